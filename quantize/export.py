@@ -20,6 +20,7 @@ import numpy as np
 import onnx
 import torch
 
+from quantize.fold import fold_batchnorm
 from quantize.fuse import fuse_attention
 from quantize.spec import StageSpec
 
@@ -117,10 +118,12 @@ def export_stage(module: torch.nn.Module, spec: StageSpec, feeds: dict[str, np.n
         raise ExportError(f"{spec.name}: {exporter} export failed: {first[:300]}") from e
     declare_io(model, spec)
     name_after_modules(model)
-    fused = fuse_attention(model)          # recorded: inspect and the tests can see it
-    if fused:
-        prop = model.metadata_props.add()
-        prop.key, prop.value = "dsdrive.fused_attention", str(fused)
+    # Both rewrites are recorded in the graph's metadata: inspect and the tests see them.
+    for key, count in (("dsdrive.folded_batchnorm", fold_batchnorm(model)),
+                       ("dsdrive.fused_attention", fuse_attention(model))):
+        if count:
+            prop = model.metadata_props.add()
+            prop.key, prop.value = key, str(count)
     model.producer_name = f"dsdrive-edge quantize ({exporter} exporter)"
     save_model(model, path)
     onnx.checker.check_model(str(path), full_check=True)

@@ -118,3 +118,14 @@ def test_vision_attention_is_fused_and_nothing_masked_is(st):
             assert left and all("Qformer" in n for n in left)
         else:
             assert not mha and "dsdrive.fused_attention" not in props, stage
+
+
+def test_encoder_batchnorm_is_folded_into_its_convolutions(st):
+    """quantize.fold at export: no BatchNormalization reads a Conv's output any more (the
+    int8 passes see folded weights); those behind a ReLU (PointPillars) stay."""
+    g = onnx.load(str(st.paths["encoder"]), load_external_data=False)
+    producer = {o: n.op_type for n in g.graph.node for o in n.output}
+    behind = [producer.get(n.input[0]) for n in g.graph.node if n.op_type == "BatchNormalization"]
+    props = {p.key: p.value for p in g.metadata_props}
+    assert "Conv" not in behind and int(props["dsdrive.folded_batchnorm"]) > 0
+    assert set(behind) <= {"Relu"}
