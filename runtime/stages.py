@@ -131,6 +131,9 @@ class OrtStages:
         so.enable_mem_pattern = fixed
         so.enable_cpu_mem_arena = True
         so.log_severity_level = 3
+        # The four stages run one after another on the same cores: a pool left spinning
+        # after its run competes with the next stage's threads.
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             return ort.InferenceSession(str(entry.path), sess_options=so, providers=self.providers,
                                         provider_options=self.provider_options)
