@@ -30,6 +30,8 @@ from typing import Callable
 
 import numpy as np
 
+from edge import kernels
+
 _PIL_PRECISION_BITS = 22          # libImaging/Resample.c: 32 - 8 - 2
 _CV_COEF_BITS = 11                # OpenCV INTER_RESIZE_COEF_BITS
 _BLOCK = 8                        # outputs per GEMM block (8: least CPU for 3.5x bicubic)
@@ -198,23 +200,117 @@ def _cv2_resize_crop(img: np.ndarray, out_wh, crop: int) -> np.ndarray:
     return np.clip((r + 2) >> 2, 0, 255).astype(np.float32)            # [crop, crop, 3]
 
 
-# method name -> resize_crop implementation (img, (W, H), crop) -> [crop, crop, 3] f32
-_METHODS: dict[str, Callable[[np.ndarray, tuple[int, int], int], np.ndarray]] = {
+# method name -> reference implementation (img, (W, H), crop) -> [crop, crop, 3] f32
+_REFERENCE: dict[str, Callable[[np.ndarray, tuple[int, int], int], np.ndarray]] = {
     "pil-bicubic": lambda img, wh, c: _pil_resize_crop(img, wh, c, "bicubic"),
     "pil-bilinear": lambda img, wh, c: _pil_resize_crop(img, wh, c, "bilinear"),
     "cv2-linear": _cv2_resize_crop,
 }
-METHODS = tuple(_METHODS)
+METHODS = tuple(_REFERENCE)
+
+
+def _check_method(method: str) -> None:
+    if method not in _REFERENCE:
+        raise ValueError(f"unknown resize method {method!r}; known: {', '.join(METHODS)}")
+
+
+def resize_crop_reference(img: np.ndarray, out_wh: tuple[int, int], crop: int,
+                          method: str) -> np.ndarray:
+    """The numpy reference: resize an RGB image [H, W, 3] uint8 to out_wh = (W, H), then
+    centre-crop crop x crop. Returns float32 [crop, crop, 3] with whole numbers 0..255
+    (what the library's uint8 output holds). method: one of METHODS.
+
+    Slow (5-15 ms for the front view); the runtime uses `resize_crop_normalise`, which
+    tests/test_sensors.py holds to this function.
+    """
+    _check_method(method)
+    return _REFERENCE[method](img, (int(out_wh[0]), int(out_wh[1])), int(crop))
+
+
+# ------------------------------------------------------------------ compiled fast path
+
+def _pil_taps(w: np.ndarray, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows [start, start+n) of a PIL weight matrix [out, in] as (first input index [n]
+    int64, taps [n, K] int32 in 22-bit fixed point, K a multiple of 4). Windows near the far edge start
+    earlier (leading zero taps) so every window of K lies inside the input."""
+    w = w[start:start + n]
+    nz = w != 0.0
+    first = nz.argmax(axis=1)
+    last = w.shape[1] - nz[:, ::-1].argmax(axis=1)                 # exclusive
+    k = -(-int((last - first).max()) // 4) * 4                     # the kernel sums 4 taps a sweep
+    begin = np.minimum(first, w.shape[1] - k)
+    taps = np.zeros((n, k), np.int32)
+    for i in range(n):
+        o = first[i] - begin[i]
+        fixed = np.rint(w[i, first[i]:last[i]] * (1 << _PIL_PRECISION_BITS))
+        taps[i, o:o + last[i] - first[i]] = fixed.astype(np.int32)  # exact: pil_weights is k / 2**22
+    return begin.astype(np.int64), taps
+
+
+@dataclass(frozen=True)
+class ResizePlan:
+    """One view's resize + centre crop, precomputed: taps, the source band, the kernel.
+
+    run(img, scale, bias, out) writes out[c, y, x] = v * scale[c] + bias[c] (f32 [3, crop,
+    crop]), v the library's uint8 output pixel.
+    """
+    method: str
+    in_hw: tuple[int, int]
+    crop: int
+    args: tuple                       # the kernel's geometry arguments
+
+    def run(self, img: np.ndarray, scale: np.ndarray, bias: np.ndarray, out: np.ndarray) -> None:
+        if img.shape != (*self.in_hw, 3) or img.dtype != np.uint8:
+            raise ValueError(f"image {img.shape} {img.dtype}, plan for {(*self.in_hw, 3)} uint8")
+        if out.shape != (3, self.crop, self.crop) or out.dtype != np.float32:
+            raise ValueError(f"out {out.shape} {out.dtype}, expected {(3, self.crop, self.crop)} float32")
+        _KERNELS[self.method](img, *self.args, scale, bias, out)
+
+
+# method -> compiled kernel (img, *ResizePlan.args, scale, bias, out)
+_KERNELS = {"pil-bicubic": kernels.pil_resample, "pil-bilinear": kernels.pil_resample,
+            "cv2-linear": kernels.cv2_linear}
+
+
+@lru_cache(maxsize=None)
+def resize_plan(in_hw: tuple[int, int], out_wh: tuple[int, int], crop: int, method: str) -> ResizePlan:
+    """The ResizePlan of an [H, W, 3] image resized to out_wh = (W, H), centre crop `crop`."""
+    _check_method(method)
+    (in_h, in_w), (out_w, out_h) = (int(in_hw[0]), int(in_hw[1])), (int(out_wh[0]), int(out_wh[1]))
+    if method == "cv2-linear":
+        tx, ty = _cv2_plan((in_h, in_w), (out_w, out_h), crop)
+        args = tuple(np.ascontiguousarray(a, np.int64) for a in
+                     (tx.i0, tx.i1, tx.w0, tx.w1, ty.i0, ty.i1, ty.w0, ty.w1))
+    else:
+        name = method.removeprefix("pil-")
+        hx, hw = _pil_taps(pil_weights(in_w, out_w, name), center_crop_offset(out_w, crop), crop)
+        vy, vw = _pil_taps(pil_weights(in_h, out_h, name), center_crop_offset(out_h, crop), crop)
+        c0, r0 = int(hx.min()), int(vy.min())
+        bw, bh = int(hx.max()) + hw.shape[1] - c0, int(vy.max()) + vw.shape[1] - r0
+        args = (r0, c0, bh, bw, hx, hw, vy, vw)
+    return ResizePlan(method, (in_h, in_w), int(crop), args)
+
+
+def resize_crop_normalise(img: np.ndarray, out_wh: tuple[int, int], crop: int, method: str,
+                          scale: np.ndarray, bias: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """resize_crop, then out[c] = v * scale[c] + bias[c] into out (f32 [3, crop, crop]),
+    in one compiled pass. Returns out."""
+    resize_plan(img.shape[:2], (int(out_wh[0]), int(out_wh[1])), int(crop), method).run(
+        img, scale, bias, out)
+    return out
+
+
+_ONE = np.ones(3, np.float32)
+_ZERO = np.zeros(3, np.float32)
 
 
 def resize_crop(img: np.ndarray, out_wh: tuple[int, int], crop: int, method: str) -> np.ndarray:
     """Resize an RGB image [H, W, 3] uint8 to out_wh = (W, H), then centre-crop crop x crop.
 
     Returns float32 [crop, crop, 3] with whole numbers 0..255 (what the library's uint8
-    output holds). method: one of METHODS.
+    output holds). method: one of METHODS. The compiled path (bit-exact against Pillow /
+    OpenCV); `resize_crop_reference` is the numpy reference.
     """
-    try:
-        impl = _METHODS[method]
-    except KeyError:
-        raise ValueError(f"unknown resize method {method!r}; known: {', '.join(METHODS)}") from None
-    return impl(img, (int(out_wh[0]), int(out_wh[1])), int(crop))
+    chw = np.empty((3, int(crop), int(crop)), np.float32)
+    resize_crop_normalise(img, out_wh, crop, method, _ONE, _ZERO, chw)
+    return np.ascontiguousarray(chw.transpose(1, 2, 0))

@@ -12,8 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from edge import kernels
 from edge.config import FRONT_SIZE, MAX_POINTS, POINT_FEATURES, SIDE_SIZE
-from edge.imageops import resize_crop
+from edge.imageops import resize_crop_normalise, resize_crop_reference
 
 # Camera geometry: name -> raw (H, W, 3). Raw RGB, H x W x 3, uint8.
 FRONT_SHAPE = (900, 1200, 3)
@@ -149,25 +150,88 @@ def validate(frame: Frame, prev_timestamp: float | None = None) -> None:
         _check_text("notice", frame.notice)
 
 
-def preprocess_image(img: np.ndarray, view: str) -> np.ndarray:
-    """One camera image [H, W, 3] uint8 -> normalised encoder view f32 [1, 3, S, S]."""
+def preprocess_image(img: np.ndarray, view: str, out: np.ndarray | None = None) -> np.ndarray:
+    """One camera image [H, W, 3] uint8 -> normalised encoder view f32 [1, 3, S, S]
+    (resize, crop, /255 and ImageNet mean/std in one compiled pass), into out if given."""
     _, size, crop, method = VIEWS[view]
-    hwc = resize_crop(img, size, crop, method)                  # [S, S, 3], 0..255
+    if out is None:
+        out = np.empty((1, 3, crop, crop), np.float32)
+    resize_crop_normalise(img, size, crop, method, _PIXEL_SCALE, _PIXEL_BIAS, out[0])
+    return out
+
+
+_KERNEL_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def preprocess_lidar(points: np.ndarray, rng: np.random.Generator,
+                     out: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Raw points [N, >=4] -> (lidar f32 [MAX_POINTS, 4], num_points), as LMDrive's
+    lidar_to_raw_features: drop the ego box, shuffle, cut / zero-pad, NaN/inf -> 0,
+    rotate by -90 deg (x' = y, y' = -x). Writes into out (f32 [MAX_POINTS, 4]) if given.
+
+    Order details kept from LMDrive: the ego-box test runs on the raw values, so a point
+    with a NaN/inf coordinate is kept (NaN compares false) and becomes 0 afterwards, and
+    it counts in num_points. Only the real rows are rotated; padding rows stay +0.0
+    (LMDrive rotates all rows, which gives the same zeros). The shuffle is
+    rng.permutation(K) of the K kept points, as before: the same rng gives the same rows.
+    """
+    if out is None:
+        out = np.empty((MAX_POINTS, POINT_FEATURES), np.float32)
+    if points.dtype not in _KERNEL_FLOATS:                     # float16, longdouble
+        points = points.astype(np.float64)
+    keep = kernels.lidar_keep(points, EGO_HALF_SIZE)             # [K] int64
+    order = rng.permutation(len(keep))[:MAX_POINTS]             # shuffle, then cut
+    kernels.lidar_fill(points, keep, order, out)
+    return out, len(order)
+
+
+def alloc_inputs() -> dict[str, np.ndarray]:
+    """Output buffers for preprocess(..., out=): the encoder stage inputs, batch 1."""
+    out = {view: np.empty((1, 3, crop, crop), np.float32)
+           for view, (_, _, crop, _) in VIEWS.items()}
+    out["lidar"] = np.empty((1, MAX_POINTS, POINT_FEATURES), np.float32)
+    out["num_points"] = np.empty(1, np.int64)
+    out["speed"] = np.empty((1, 1), np.float32)
+    return out
+
+
+def preprocess(frame: Frame, rng: np.random.Generator,
+               out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """Frame -> encoder stage inputs (all but the instruction ones), batch 1:
+
+    front f32 [1,3,224,224]; left, right, rear, focus f32 [1,3,128,128];
+    lidar f32 [1,40000,4]; num_points int64 [1]; speed f32 [1,1].
+    rng drives the LiDAR shuffle (the only randomness). Raises FrameError on a bad frame
+    (validate() without the timestamp order check).
+
+    out: buffers from alloc_inputs() to fill and return (the next call overwrites them);
+    None allocates new arrays (about 1 MB, which callers may keep).
+    """
+    validate(frame)
+    if out is None:
+        out = alloc_inputs()
+    for view, (cam, _, _, _) in VIEWS.items():
+        preprocess_image(getattr(frame, cam), view, out[view])
+    _, out["num_points"][0] = preprocess_lidar(frame.lidar, rng, out["lidar"][0])
+    out["speed"][0, 0] = frame.speed
+    return out
+
+
+# ------------------------------------------------------------------ numpy reference
+# The implementation before the compiled kernels (edge/kernels.py), kept as the reference
+# that tests/test_sensors.py holds preprocess() to and bench/preprocess_speed.py times.
+
+def preprocess_image_reference(img: np.ndarray, view: str) -> np.ndarray:
+    """preprocess_image through numpy: resize_crop_reference, then scale and bias."""
+    _, size, crop, method = VIEWS[view]
+    hwc = resize_crop_reference(img, size, crop, method)        # [S, S, 3], 0..255
     hwc *= _PIXEL_SCALE
     hwc += _PIXEL_BIAS
     return np.ascontiguousarray(hwc.transpose(2, 0, 1))[None]  # [1, 3, S, S]
 
 
-def preprocess_lidar(points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, int]:
-    """Raw points [N, >=4] -> (lidar f32 [MAX_POINTS, 4], num_points), as LMDrive's
-    lidar_to_raw_features: drop the ego box, shuffle, cut / zero-pad, NaN/inf -> 0,
-    rotate by -90 deg (x' = y, y' = -x).
-
-    Order details kept from LMDrive: the ego-box test runs on the raw values, so a point
-    with a NaN/inf coordinate is kept (NaN compares false) and becomes 0 afterwards, and
-    it counts in num_points. Only the real rows are rotated; padding rows stay +0.0
-    (LMDrive rotates all rows, which gives the same zeros).
-    """
+def preprocess_lidar_reference(points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """preprocess_lidar through numpy (boolean mask, fancy-index gather, in-place rotate)."""
     xyzi = points[:, :POINT_FEATURES]
     x, y = xyzi[:, 0], xyzi[:, 1]
     h = EGO_HALF_SIZE
@@ -186,18 +250,12 @@ def preprocess_lidar(points: np.ndarray, rng: np.random.Generator) -> tuple[np.n
     return out, num_points
 
 
-def preprocess(frame: Frame, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Frame -> encoder stage inputs (all but the instruction ones), batch 1:
-
-    front f32 [1,3,224,224]; left, right, rear, focus f32 [1,3,128,128];
-    lidar f32 [1,40000,4]; num_points int64 [1]; speed f32 [1,1].
-    rng drives the LiDAR shuffle (the only randomness). Raises FrameError on a bad frame
-    (validate() without the timestamp order check).
-    """
+def preprocess_reference(frame: Frame, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """preprocess() through the numpy reference (same keys, shapes, dtypes)."""
     validate(frame)
-    out = {view: preprocess_image(getattr(frame, cam), view)
+    out = {view: preprocess_image_reference(getattr(frame, cam), view)
            for view, (cam, _, _, _) in VIEWS.items()}
-    lidar, n = preprocess_lidar(frame.lidar, rng)
+    lidar, n = preprocess_lidar_reference(frame.lidar, rng)
     out["lidar"] = lidar[None]
     out["num_points"] = np.array([n], np.int64)
     out["speed"] = np.array([[frame.speed]], np.float32)
