@@ -9,8 +9,8 @@ in ms, old / new ratio, and the max |new - old| of each output:
   (so the new column includes what the old one spends in "normalise");
 - normalise: old only (uint8 values * scale + bias, then the NCHW transpose, all views);
 - lidar: pad / sample / rotate of the raw sweep;
-- preprocess: the whole call (validate included); new with fresh outputs and with
-  alloc_inputs() buffers (out=).
+- preprocess: the whole call (validate included); new with fresh outputs, with
+  alloc_inputs() buffers (out=), and as Preprocessor (own buffers) on 1 and 2 threads.
 
     python bench/preprocess_speed.py                   # 200 frames
     python bench/preprocess_speed.py --frames 500 --warmup 20
@@ -26,8 +26,8 @@ import numpy as np
 
 from edge import sensors
 from edge.imageops import resize_crop_reference
-from edge.sensors import (VIEWS, alloc_inputs, preprocess, preprocess_image, preprocess_lidar,
-                          preprocess_lidar_reference, preprocess_reference)
+from edge.sensors import (VIEWS, Preprocessor, alloc_inputs, preprocess, preprocess_image,
+                          preprocess_lidar, preprocess_lidar_reference, preprocess_reference)
 from edge.sources import SyntheticSource
 
 
@@ -48,6 +48,7 @@ def run(frames: int, warmup: int, seed: int) -> dict[str, dict[str, list[float]]
     t: dict[str, dict[str, list[float]]] = {"old": {}, "new": {}}
     diff: dict[str, float] = {}
     bufs = alloc_inputs()
+    one, two = Preprocessor(threads=1), Preprocessor(threads=2)
     for i in range(warmup + frames):
         f = src.next_frame()
         row: dict[str, dict[str, float]] = {"old": {}, "new": {}}
@@ -66,12 +67,17 @@ def run(frames: int, warmup: int, seed: int) -> dict[str, dict[str, list[float]]
         row["old"]["preprocess"], old = _ms(preprocess_reference, f, np.random.default_rng(i))
         row["new"]["preprocess"], new = _ms(preprocess, f, np.random.default_rng(i))
         row["new"]["preprocess out="], _ = _ms(preprocess, f, np.random.default_rng(i), bufs)
+        row["new"]["Preprocessor(1)"], _ = _ms(one, f, np.random.default_rng(i))
+        row["new"]["Preprocessor(2)"], got = _ms(two, f, np.random.default_rng(i))
+        diff["Preprocessor(2)"] = max(diff.get("Preprocessor(2)", 0.0),
+                                      max(float(np.abs(got[k] - old[k]).max()) for k in got))
         diff["preprocess"] = max(diff.get("preprocess", 0.0),
                                  max(float(np.abs(new[k] - old[k]).max()) for k in new))
         if i >= warmup:
             for side in ("old", "new"):
                 for part, ms in row[side].items():
                     t[side].setdefault(part, []).append(ms)
+    two.close()
     return t, diff
 
 

@@ -249,46 +249,65 @@ def _pil_taps(w: np.ndarray, start: int, n: int) -> tuple[np.ndarray, np.ndarray
 
 @dataclass(frozen=True)
 class ResizePlan:
-    """One view's resize + centre crop, precomputed: taps, the source band, the kernel.
+    """One view's resize + centre crop, precomputed: taps, the source band, the kernel,
+    for each of `len(parts)` ranges of output rows (so that threads can share a view).
 
-    run(img, scale, bias, out) writes out[c, y, x] = v * scale[c] + bias[c] (f32 [3, crop,
-    crop]), v the library's uint8 output pixel.
+    run(img, scale, bias, out, part) writes out[c, y, x] = v * scale[c] + bias[c] (f32
+    [3, crop, crop]) for the rows of that part (all rows for part=None), v the library's
+    uint8 output pixel.
     """
     method: str
     in_hw: tuple[int, int]
     crop: int
-    args: tuple                       # the kernel's geometry arguments
+    parts: tuple[tuple[int, int, tuple], ...]   # (first row, end row, the kernel's geometry)
 
-    def run(self, img: np.ndarray, scale: np.ndarray, bias: np.ndarray, out: np.ndarray) -> None:
+    def run(self, img: np.ndarray, scale: np.ndarray, bias: np.ndarray, out: np.ndarray,
+            part: int | None = None) -> None:
         if img.shape != (*self.in_hw, 3) or img.dtype != np.uint8:
             raise ValueError(f"image {img.shape} {img.dtype}, plan for {(*self.in_hw, 3)} uint8")
         if out.shape != (3, self.crop, self.crop) or out.dtype != np.float32:
             raise ValueError(f"out {out.shape} {out.dtype}, expected {(3, self.crop, self.crop)} float32")
-        _KERNELS[self.method](img, *self.args, scale, bias, out)
+        kernel = _KERNELS[self.method]
+        for y0, y1, args in self.parts if part is None else self.parts[part:part + 1]:
+            kernel(img, *args, scale, bias, out[:, y0:y1])
 
 
-# method -> compiled kernel (img, *ResizePlan.args, scale, bias, out)
+# method -> compiled kernel (img, *geometry, scale, bias, out)
 _KERNELS = {"pil-bicubic": kernels.pil_resample, "pil-bilinear": kernels.pil_resample,
             "cv2-linear": kernels.cv2_linear}
 
 
+def _row_ranges(n: int, parts: int) -> list[tuple[int, int]]:
+    edges = [n * i // parts for i in range(parts + 1)]
+    return list(zip(edges[:-1], edges[1:]))
+
+
 @lru_cache(maxsize=None)
-def resize_plan(in_hw: tuple[int, int], out_wh: tuple[int, int], crop: int, method: str) -> ResizePlan:
-    """The ResizePlan of an [H, W, 3] image resized to out_wh = (W, H), centre crop `crop`."""
+def resize_plan(in_hw: tuple[int, int], out_wh: tuple[int, int], crop: int, method: str,
+                parts: int = 1) -> ResizePlan:
+    """The ResizePlan of an [H, W, 3] image resized to out_wh = (W, H), centre crop `crop`,
+    its output rows cut into `parts` ranges (each reads only the source rows it needs)."""
     _check_method(method)
     (in_h, in_w), (out_w, out_h) = (int(in_hw[0]), int(in_hw[1])), (int(out_wh[0]), int(out_wh[1]))
+    ranges = _row_ranges(int(crop), int(parts))
     if method == "cv2-linear":
         tx, ty = _cv2_plan((in_h, in_w), (out_w, out_h), crop)
-        args = tuple(np.ascontiguousarray(a, np.int64) for a in
-                     (tx.i0, tx.i1, tx.w0, tx.w1, ty.i0, ty.i1, ty.w0, ty.w1))
+        x = tuple(np.ascontiguousarray(a, np.int64) for a in (tx.i0, tx.i1, tx.w0, tx.w1))
+        y = tuple(np.ascontiguousarray(a, np.int64) for a in (ty.i0, ty.i1, ty.w0, ty.w1))
+        geometry = [x + tuple(a[y0:y1] for a in y) for y0, y1 in ranges]
     else:
         name = method.removeprefix("pil-")
         hx, hw = _pil_taps(pil_weights(in_w, out_w, name), center_crop_offset(out_w, crop), crop)
         vy, vw = _pil_taps(pil_weights(in_h, out_h, name), center_crop_offset(out_h, crop), crop)
-        c0, r0 = int(hx.min()), int(vy.min())
-        bw, bh = int(hx.max()) + hw.shape[1] - c0, int(vy.max()) + vw.shape[1] - r0
-        args = (r0, c0, bh, bw, hx, hw, vy, vw)
-    return ResizePlan(method, (in_h, in_w), int(crop), args)
+        c0 = int(hx.min())
+        bw = int(hx.max()) + hw.shape[1] - c0
+        geometry = []
+        for y0, y1 in ranges:                   # the band of source rows this part reads
+            r0 = int(vy[y0:y1].min())
+            bh = int(vy[y0:y1].max()) + vw.shape[1] - r0
+            geometry.append((r0, c0, bh, bw, hx, hw, vy[y0:y1].copy(), vw[y0:y1].copy()))
+    return ResizePlan(method, (in_h, in_w), int(crop),
+                      tuple((y0, y1, g) for (y0, y1), g in zip(ranges, geometry)))
 
 
 def resize_crop_normalise(img: np.ndarray, out_wh: tuple[int, int], crop: int, method: str,

@@ -8,13 +8,14 @@ leaderboard/team_code/lmdriver_agent.py: `create_carla_rgb_transform`,
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from edge import kernels
 from edge.config import FRONT_SIZE, MAX_POINTS, POINT_FEATURES, SIDE_SIZE
-from edge.imageops import resize_crop_normalise, resize_crop_reference
+from edge.imageops import resize_crop_normalise, resize_crop_reference, resize_plan
 
 # Camera geometry: name -> raw (H, W, 3). Raw RGB, H x W x 3, uint8.
 FRONT_SHAPE = (900, 1200, 3)
@@ -202,7 +203,7 @@ def preprocess(frame: Frame, rng: np.random.Generator,
     front f32 [1,3,224,224]; left, right, rear, focus f32 [1,3,128,128];
     lidar f32 [1,40000,4]; num_points int64 [1]; speed f32 [1,1].
     rng drives the LiDAR shuffle (the only randomness). Raises FrameError on a bad frame
-    (validate() without the timestamp order check).
+    (validate() without the timestamp order check). One thread; see Preprocessor for two.
 
     out: buffers from alloc_inputs() to fill and return (the next call overwrites them);
     None allocates new arrays (about 1 MB, which callers may keep).
@@ -215,6 +216,46 @@ def preprocess(frame: Frame, rng: np.random.Generator,
     _, out["num_points"][0] = preprocess_lidar(frame.lidar, rng, out["lidar"][0])
     out["speed"][0, 0] = frame.speed
     return out
+
+
+class Preprocessor:
+    """preprocess() into buffers allocated once, on one or two threads.
+
+    Call it as preprocess: `p(frame, rng)` returns its own buffers, which the next call
+    overwrites (copy what you keep). With threads=2 a worker thread computes the lower
+    half of every camera view's rows while the calling thread computes the upper half and
+    the LiDAR (the kernels release the GIL); the outputs are the same as with one thread.
+    close() stops the worker.
+    """
+
+    def __init__(self, threads: int = 1):
+        if threads not in (1, 2):
+            raise ValueError(f"threads must be 1 or 2, got {threads}")
+        self.threads = threads
+        self.out = alloc_inputs()
+        # (camera, plan, output planes [3, S, S]) for each view
+        self._views = [(cam, resize_plan(CAMERA_SHAPES[cam][:2], size, crop, method, threads),
+                        self.out[view][0]) for view, (cam, size, crop, method) in VIEWS.items()]
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="preprocess") if threads == 2 else None
+
+    def _images(self, frame: Frame, part: int) -> None:
+        for cam, plan, planes in self._views:
+            plan.run(getattr(frame, cam), _PIXEL_SCALE, _PIXEL_BIAS, planes, part)
+
+    def __call__(self, frame: Frame, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        validate(frame)
+        out = self.out
+        lower = self._pool.submit(self._images, frame, 1) if self._pool else None
+        self._images(frame, 0)
+        _, out["num_points"][0] = preprocess_lidar(frame.lidar, rng, out["lidar"][0])
+        out["speed"][0, 0] = frame.speed
+        if lower is not None:
+            lower.result()
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
 
 
 # ------------------------------------------------------------------ numpy reference

@@ -1,4 +1,4 @@
-"""Frame validation and preprocessing (edge/sensors.py, edge/imageops.py)."""
+"""Frame validation and preprocessing (edge/sensors.py, edge/imageops.py, edge/kernels.py)."""
 from __future__ import annotations
 
 import subprocess
@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 
 from edge.config import FRONT_SIZE, MAX_POINTS, SIDE_SIZE
-from edge.imageops import center_crop_offset, resize_crop
+from edge.imageops import center_crop_offset, resize_crop, resize_crop_reference
 from edge.sensors import (IMAGENET_MEAN, IMAGENET_STD, MAX_RAW_POINTS, Frame, FrameError,
-                          preprocess, preprocess_lidar, validate)
+                          Preprocessor, alloc_inputs, preprocess, preprocess_lidar,
+                          preprocess_lidar_reference, preprocess_reference, validate)
+from edge.sources import SyntheticSource
 
 
 def make_frame(**over) -> Frame:
@@ -114,10 +116,12 @@ def test_resize_matches_pillow(shape, out_wh, crop, method, filter_name):
     ref = np.asarray(Image.fromarray(img).resize(out_wh, getattr(Image.Resampling, filter_name)))
     top, left = center_crop_offset(out_wh[1], crop), center_crop_offset(out_wh[0], crop)
     ref = ref[top:top + crop, left:left + crop].astype(np.float32)
-    got = resize_crop(img, out_wh, crop, method)
-    diff = np.abs(got - ref) / 255.0
+    # the compiled path runs Pillow's integer arithmetic: bit-exact
+    np.testing.assert_array_equal(resize_crop(img, out_wh, crop, method), ref)
+    # the numpy reference runs it in float32: off by one on rare pixels only
+    diff = np.abs(resize_crop_reference(img, out_wh, crop, method) - ref) / 255.0
     assert diff.max() <= 1 / 255 + 1e-7
-    assert (diff > 0).mean() < 0.01                 # off by one on rare pixels only
+    assert (diff > 0).mean() < 0.01
 
 
 def test_front_view_equals_lmdrive_transform_with_pillow():
@@ -137,9 +141,85 @@ def test_focus_matches_opencv():
     np.testing.assert_array_equal(resize_crop(img, (800, 600), 128, "cv2-linear"), ref)
 
 
+def test_focus_compiled_equals_reference():
+    # both run OpenCV's integer arithmetic (the reference is bit-exact against cv2)
+    img = smooth_image(900, 1200, seed=3)
+    np.testing.assert_array_equal(resize_crop(img, (800, 600), 128, "cv2-linear"),
+                                  resize_crop_reference(img, (800, 600), 128, "cv2-linear"))
+
+
 def test_unknown_resize_method():
-    with pytest.raises(ValueError, match="unknown resize method 'nearest'"):
-        resize_crop(np.zeros((10, 10, 3), np.uint8), (5, 5), 4, "nearest")
+    for fn in (resize_crop, resize_crop_reference):
+        with pytest.raises(ValueError, match="unknown resize method 'nearest'"):
+            fn(np.zeros((10, 10, 3), np.uint8), (5, 5), 4, "nearest")
+
+
+# ------------------------------------------------- compiled path vs the numpy reference
+
+# One uint8 level in normalised units per channel: 1 / (255 * std) = 0.0171 .. 0.0175.
+_LEVEL = np.array([1 / (255 * s) for s in IMAGENET_STD], np.float32)[:, None, None]
+
+
+def _reference_frames() -> list[Frame]:
+    src = SyntheticSource(3)
+    return [make_frame(),                                           # uniform noise
+            make_frame(front=smooth_image(900, 1200, 1), left=smooth_image(300, 400, 2),
+                       right=smooth_image(300, 400, 3), rear=smooth_image(300, 400, 4),
+                       lidar=np.random.default_rng(5).uniform(-50, 50, (60_000, 4)).astype(np.float32)),
+            *(src.next_frame() for _ in range(3))]                  # the synthetic drive
+
+
+def test_preprocess_matches_numpy_reference():
+    """The tolerance of the compiled path against the implementation it replaced
+    (preprocess_reference): camera views within one uint8 level (the reference's float32
+    GEMMs round a few pixels in 10^4 differently from Pillow; the compiled path is
+    Pillow's integer arithmetic), on at most 0.1% of the values, mean |diff| <= 2e-5;
+    everything else identical."""
+    for i, frame in enumerate(_reference_frames()):
+        got = preprocess(frame, np.random.default_rng(i))
+        ref = preprocess_reference(frame, np.random.default_rng(i))
+        assert set(got) == set(ref)
+        for k in ("front", "left", "right", "rear", "focus"):
+            assert got[k].shape == ref[k].shape and got[k].dtype == ref[k].dtype, k
+            diff = np.abs(got[k] - ref[k])[0]                         # [3, S, S]
+            assert (diff <= _LEVEL + 1e-6).all(), (i, k, float(diff.max()))
+            assert (diff > 0).mean() <= 1e-3, (i, k)
+            assert diff.mean() <= 2e-5, (i, k)
+        for k in ("lidar", "num_points", "speed"):
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+            assert got[k].dtype == ref[k].dtype, k
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.float16])
+def test_lidar_matches_numpy_reference(dtype):
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-3, 3, (5000, 5)).astype(dtype)               # many in the ego box
+    pts[::97, 0], pts[::89, 2], pts[::83, 3] = np.nan, np.inf, -np.inf
+    pts[::79, 1] = 0.0
+    got, n = preprocess_lidar(pts, np.random.default_rng(1))
+    ref, n_ref = preprocess_lidar_reference(pts, np.random.default_rng(1))
+    assert n == n_ref
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))     # +0.0 stays +0.0
+
+
+def test_preprocessor_buffers_and_two_threads_match_preprocess():
+    frames = _reference_frames()[:3]
+    one, two = Preprocessor(threads=1), Preprocessor(threads=2)
+    try:
+        for i, frame in enumerate(frames):
+            want = preprocess(frame, np.random.default_rng(i))
+            for p in (one, two):
+                got = p(frame, np.random.default_rng(i))
+                assert got is p.out                                   # its own buffers
+                for k in want:
+                    np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    finally:
+        two.close()
+    bufs = alloc_inputs()
+    assert preprocess(frames[0], np.random.default_rng(0), bufs) is bufs
+    with pytest.raises(ValueError, match="threads must be 1 or 2"):
+        Preprocessor(threads=3)
 
 
 # ------------------------------------------------------------------------------ lidar
