@@ -231,13 +231,13 @@ def resize_crop_reference(img: np.ndarray, out_wh: tuple[int, int], crop: int,
 
 def _pil_taps(w: np.ndarray, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Rows [start, start+n) of a PIL weight matrix [out, in] as (first input index [n]
-    int64, taps [n, K] int32 in 22-bit fixed point, K a multiple of 4). Windows near the far edge start
+    int64, taps [n, K] int32 in 22-bit fixed point). Windows near the far edge start
     earlier (leading zero taps) so every window of K lies inside the input."""
     w = w[start:start + n]
     nz = w != 0.0
     first = nz.argmax(axis=1)
     last = w.shape[1] - nz[:, ::-1].argmax(axis=1)                 # exclusive
-    k = -(-int((last - first).max()) // 4) * 4                     # the kernel sums 4 taps a sweep
+    k = int((last - first).max())
     begin = np.minimum(first, w.shape[1] - k)
     taps = np.zeros((n, k), np.int32)
     for i in range(n):

@@ -35,15 +35,21 @@ _PIL_BITS = 22
 
 
 @nb.njit(inline="always")
-def _taps4(acc, j_len, src, i0, w):
+def _taps(acc, j_len, src, i0, w):
     """acc[:j_len] += sum_k w[k] * src[i0 + k, :j_len] (int32), four taps per sweep so the
-    accumulator is loaded and stored once per four multiply-adds. len(w) % 4 == 0."""
-    for k in range(0, w.shape[0], 4):
+    accumulator is loaded and stored once per four multiply-adds."""
+    k_len = w.shape[0]
+    k4 = k_len - k_len % 4
+    for k in range(0, k4, 4):
         w0, w1, w2, w3 = w[k], w[k + 1], w[k + 2], w[k + 3]
         a, b, c, d = src[i0 + k], src[i0 + k + 1], src[i0 + k + 2], src[i0 + k + 3]
         for j in range(j_len):
             acc[j] = np.int32(acc[j] + np.int32(w0 * np.int32(a[j])) + np.int32(w1 * np.int32(b[j]))
                               + np.int32(w2 * np.int32(c[j])) + np.int32(w3 * np.int32(d[j])))
+    for k in range(k4, k_len):
+        wk, a = w[k], src[i0 + k]
+        for j in range(j_len):
+            acc[j] = np.int32(acc[j] + np.int32(wk * np.int32(a[j])))
 
 
 _STRIP = 32          # source rows per strip of the horizontal pass: its scratch stays in L2
@@ -54,7 +60,7 @@ def pil_resample(img, r0, c0, bh, bw, hx, hw, vy, vw, scale, bias, out):
     """Pillow resample of the band img[r0:r0+bh, c0:c0+bw] (u8 [H, W, 3]) to out (f32 [3, n, n]).
 
     hx [n] int64: first source column of each output column (absolute), hw [n, Kh] int32
-    its taps (22-bit fixed point, zero padded to a multiple of 4); vy, vw the same for rows. Every tap window
+    its taps (22-bit fixed point, zero padded); vy, vw the same for rows. Every tap window
     lies inside the band.
     """
     n_x, n_y = hx.shape[0], vy.shape[0]
@@ -76,7 +82,7 @@ def pil_resample(img, r0, c0, bh, bw, hx, hw, vy, vw, scale, bias, out):
                 t[x, yl * 3 + 2] = src[c0 + x, 2]
         for xx in range(n_x):
             acc[:j_len] = half
-            _taps4(acc, j_len, t, hx[xx] - c0, hw[xx])
+            _taps(acc, j_len, t, hx[xx] - c0, hw[xx])
             for yl in range(rows):
                 for c in range(3):
                     v = acc[yl * 3 + c] >> _PIL_BITS
@@ -86,7 +92,7 @@ def pil_resample(img, r0, c0, bh, bw, hx, hw, vy, vw, scale, bias, out):
     acc = np.empty(j_len, np.int32)
     for yy in range(n_y):
         acc[:] = half
-        _taps4(acc, j_len, mid, vy[yy] - r0, vw[yy])
+        _taps(acc, j_len, mid, vy[yy] - r0, vw[yy])
         for xx in range(n_x):
             for c in range(3):
                 v = acc[xx * 3 + c] >> _PIL_BITS
