@@ -71,6 +71,7 @@ def pil_resample(img, r0, c0, bh, bw, hx, hw, vy, vw, scale, bias, out):
     mid = np.empty((bh, n_x * 3), np.uint8)
     t = np.empty((bw, _STRIP * 3), np.uint8)
     acc = np.empty(_STRIP * 3, np.int32)
+    hs = np.empty((n_x, _STRIP * 3), np.uint8)          # the strip's output, [xx, yl * 3 + c]
     for s0 in range(0, bh, _STRIP):
         rows = min(_STRIP, bh - s0)
         j_len = rows * 3
@@ -83,10 +84,15 @@ def pil_resample(img, r0, c0, bh, bw, hx, hw, vy, vw, scale, bias, out):
         for xx in range(n_x):
             acc[:j_len] = half
             _taps(acc, j_len, t, hx[xx] - c0, hw[xx])
-            for yl in range(rows):
-                for c in range(3):
-                    v = acc[yl * 3 + c] >> _PIL_BITS
-                    mid[s0 + yl, xx * 3 + c] = 0 if v < 0 else (255 if v > 255 else v)
+            hs_row = hs[xx]
+            for j in range(j_len):                          # vectorised shift + clip
+                hs_row[j] = np.uint8(min(max(acc[j] >> _PIL_BITS, 0), 255))
+        for yl in range(rows):                              # transpose back, a row at a time
+            dst = mid[s0 + yl]
+            for xx in range(n_x):
+                dst[xx * 3] = hs[xx, yl * 3]
+                dst[xx * 3 + 1] = hs[xx, yl * 3 + 1]
+                dst[xx * 3 + 2] = hs[xx, yl * 3 + 2]
     # vertical pass, then normalise into the output planes
     j_len = n_x * 3
     acc = np.empty(j_len, np.int32)
