@@ -1,4 +1,4 @@
-"""Resize + centre-crop of uint8 RGB images in numpy, matching the libraries LMDrive used.
+"""Resize + centre-crop of uint8 RGB images, matching the libraries LMDrive used.
 
 LMDrive's agent (opendilab/LMDrive, leaderboard/team_code/lmdriver_agent.py) prepares
 its cameras with two different libraries; this module reproduces both:
@@ -14,13 +14,23 @@ from the band of input pixels they read; per-geometry tables are cached.
 
 - PIL ("pil-bicubic", "pil-bilinear"): precompute_coeffs' weights rounded to PIL's 22-bit
   fixed point, horizontal pass first, round + clip to uint8 between the passes and at
-  the end, like libImaging/Resample.c. Products run as float32 block-banded GEMMs; they
-  match Pillow to +-1 on a few pixels in 10^5 (float32 vs PIL's integer accumulator).
+  the end, like libImaging/Resample.c. In the numpy reference the products run as float32
+  block-banded GEMMs, which match Pillow to +-1 on a few pixels in 10^4 (float32 vs PIL's
+  integer accumulator).
 - OpenCV ("cv2-linear"): the 11-bit coefficients and the integer vertical pass of
   VResizeLinearVec_32s8u ((S >> 4) * beta >> 16, summed, (+2) >> 2): bit-exact.
 
-`resize_crop` returns float32 [crop, crop, 3] (HWC) holding whole numbers 0..255: the
-uint8 image the library would have produced, before ToTensor's /255.
+Two implementations of that arithmetic:
+
+- the compiled path (edge/kernels.py, numba), which the runtime uses: `resize_plan` (taps,
+  source band, row ranges for threads; cached per geometry) and `resize_crop_normalise`,
+  which writes the normalised NCHW planes directly. It runs Pillow's integer accumulator
+  itself, so it is bit-exact against Pillow as well as OpenCV;
+- the numpy reference above (`resize_crop_reference`), the implementation it replaced,
+  which tests/test_sensors.py holds it to (within one uint8 level).
+
+`resize_crop` / `resize_crop_reference` return float32 [crop, crop, 3] (HWC) holding whole
+numbers 0..255: the uint8 image the library would have produced, before ToTensor's /255.
 """
 from __future__ import annotations
 
