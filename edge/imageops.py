@@ -260,7 +260,7 @@ def _pil_taps(w: np.ndarray, start: int, n: int) -> tuple[np.ndarray, np.ndarray
 @dataclass(frozen=True)
 class ResizePlan:
     """One view's resize + centre crop, precomputed: taps, the source band, the kernel,
-    for each of `len(parts)` ranges of output rows (so that threads can share a view).
+    for each of len(parts) ranges of output rows (so that threads can share a view).
 
     run(img, scale, bias, out, part) writes out[c, y, x] = v * scale[c] + bias[c] (f32
     [3, crop, crop]) for the rows of that part (all rows for part=None), v the library's
@@ -287,19 +287,24 @@ _KERNELS = {"pil-bicubic": kernels.pil_resample, "pil-bilinear": kernels.pil_res
             "cv2-linear": kernels.cv2_linear}
 
 
-def _row_ranges(n: int, parts: int) -> list[tuple[int, int]]:
-    edges = [n * i // parts for i in range(parts + 1)]
+def _row_ranges(n: int, shares: tuple[float, ...]) -> list[tuple[int, int]]:
+    """n rows cut into consecutive ranges in proportion to shares."""
+    total, edges, acc = float(sum(shares)), [0], 0.0
+    for share in shares:
+        acc += share
+        edges.append(int(round(n * acc / total)))
     return list(zip(edges[:-1], edges[1:]))
 
 
 @lru_cache(maxsize=None)
 def resize_plan(in_hw: tuple[int, int], out_wh: tuple[int, int], crop: int, method: str,
-                parts: int = 1) -> ResizePlan:
+                shares: tuple[float, ...] = (1.0,)) -> ResizePlan:
     """The ResizePlan of an [H, W, 3] image resized to out_wh = (W, H), centre crop `crop`,
-    its output rows cut into `parts` ranges (each reads only the source rows it needs)."""
+    its output rows cut into len(shares) consecutive ranges in proportion to shares (each
+    part reads only the source rows it needs)."""
     _check_method(method)
     (in_h, in_w), (out_w, out_h) = (int(in_hw[0]), int(in_hw[1])), (int(out_wh[0]), int(out_wh[1]))
-    ranges = _row_ranges(int(crop), int(parts))
+    ranges = _row_ranges(int(crop), tuple(float(x) for x in shares))
     if method == "cv2-linear":
         tx, ty = _cv2_plan((in_h, in_w), (out_w, out_h), crop)
         x = tuple(np.ascontiguousarray(a, np.int64) for a in (tx.i0, tx.i1, tx.w0, tx.w1))

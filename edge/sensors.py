@@ -222,11 +222,15 @@ class Preprocessor:
     """preprocess() into buffers allocated once, on one or two threads.
 
     Call it as preprocess: `p(frame, rng)` returns its own buffers, which the next call
-    overwrites (copy what you keep). With threads=2 a worker thread computes the lower
-    half of every camera view's rows while the calling thread computes the upper half and
-    the LiDAR (the kernels release the GIL); the outputs are the same as with one thread.
+    overwrites (copy what you keep). With threads=2 a worker thread computes the upper
+    part of every camera view's rows while the calling thread computes the rest and the
+    LiDAR (the kernels release the GIL); the outputs are the same as with one thread.
     close() stops the worker.
     """
+
+    # threads=2: the worker's share of each view's rows. The caller also runs the LiDAR
+    # (~0.75 ms against ~5 ms of views, process CPU on this host), so it takes fewer rows.
+    WORKER_SHARE = 0.57
 
     def __init__(self, threads: int = 1):
         if threads not in (1, 2):
@@ -234,7 +238,8 @@ class Preprocessor:
         self.threads = threads
         self.out = alloc_inputs()
         # (camera, plan, output planes [3, S, S]) for each view
-        self._views = [(cam, resize_plan(CAMERA_SHAPES[cam][:2], size, crop, method, threads),
+        shares = (self.WORKER_SHARE, 1.0 - self.WORKER_SHARE) if threads == 2 else (1.0,)
+        self._views = [(cam, resize_plan(CAMERA_SHAPES[cam][:2], size, crop, method, shares),
                         self.out[view][0]) for view, (cam, size, crop, method) in VIEWS.items()]
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="preprocess") if threads == 2 else None
 
@@ -245,12 +250,15 @@ class Preprocessor:
     def __call__(self, frame: Frame, rng: np.random.Generator) -> dict[str, np.ndarray]:
         validate(frame)
         out = self.out
-        lower = self._pool.submit(self._images, frame, 1) if self._pool else None
-        self._images(frame, 0)
+        if self._pool is None:
+            self._images(frame, 0)
+        else:
+            upper = self._pool.submit(self._images, frame, 0)
+            self._images(frame, 1)
         _, out["num_points"][0] = preprocess_lidar(frame.lidar, rng, out["lidar"][0])
         out["speed"][0, 0] = frame.speed
-        if lower is not None:
-            lower.result()
+        if self._pool is not None:
+            upper.result()
         return out
 
     def close(self) -> None:
