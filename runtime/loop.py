@@ -27,6 +27,7 @@ docs/hardening.md lists every fault and what the loop does with it.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable
@@ -37,7 +38,7 @@ from edge.answer import parse_waypoints
 from edge.config import TOKENS_PER_FRAME, HistoryConfig, ModelConfig
 from edge.control import SAFE_STOP, Controller
 from edge.history import RESET_INSTRUCTION, History
-from edge.sensors import Frame, FrameError, TimestampOrderError, preprocess, validate
+from edge.sensors import Frame, FrameError, Preprocessor, TimestampOrderError, validate
 from quantize.spec import MAX_BACKBONE_T, max_reason_t, stage_specs
 from runtime.feed import FrameFeed, FrameLate
 from runtime.kvcache import KVCache
@@ -101,10 +102,11 @@ class Planner:
     def __init__(self, stages, cfg: ModelConfig, tokenizer, embeddings: np.ndarray, *,
                  history: HistoryConfig | None = None, seed: int = 0,
                  clock: Callable[[], float] = time.perf_counter,
-                 preprocess: Callable = preprocess):
+                 preprocess: Callable | None = None):
         self.stages, self.cfg, self.tok, self.embeddings, self.clock = (
             stages, cfg, tokenizer, embeddings, clock)
-        self.preprocess = preprocess        # edge.sensors.preprocess (tests pass a cheap one)
+        # edge.sensors.Preprocessor (one thread unless told), or what a test passes
+        self.preprocess = preprocess or Preprocessor(threads=1)
         self.hcfg = history or cfg.history
         specs = stage_specs(cfg)
         self.cache = KVCache(specs["backbone"].inputs[2].shape)       # (L, 1, KVH, S, hd)
@@ -522,7 +524,7 @@ class Loop:
                  max_bad_frames: int = MAX_BAD_FRAMES, seed: int = 0,
                  history: HistoryConfig | None = None, rss: Callable[[], float] = rss_mb,
                  memory_budget_mb: float | None = None, costs: CostModel | None = None,
-                 preprocess: Callable = preprocess, frame_feed: bool = False):
+                 preprocess: Callable | None = None, frame_feed: bool = False):
         controller = controller or Controller()
         safe_stop = safe_stop or SAFE_STOP
         self.stages, self.profile, self.cfg = stages, profile, cfg
@@ -530,6 +532,9 @@ class Loop:
         self.controller, self.safe_stop, self.actuator = controller, safe_stop, actuator
         self.observers = list(observers)
         self.reasoning, self.max_bad_frames = reasoning, max_bad_frames
+        if preprocess is None:    # two threads halve it (5.5 -> 3.1 ms a frame, 2-core host)
+            threads = 2 if profile.runtime.intra_op_threads >= 2 and (os.cpu_count() or 1) >= 2 else 1
+            preprocess = Preprocessor(threads=threads)
         self.planner = Planner(stages, cfg, tokenizer, embeddings, history=history, seed=seed,
                                clock=clock, preprocess=preprocess)
         self.reasoner = Reasoner(stages, cfg, tokenizer, embeddings)
@@ -830,6 +835,7 @@ class Loop:
         """Let the frame reader go (with frame_feed); the loop takes no more frames."""
         if self._feed is not None:
             self._feed.close()
+        getattr(self.planner.preprocess, "close", lambda: None)()
 
     # --- many ticks ---------------------------------------------------------------------
 
