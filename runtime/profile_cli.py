@@ -18,7 +18,8 @@ def add_profile_parser(subparsers):
     p = subparsers.add_parser("profile", help="verify a bundle against a device profile",
                               description=DESCRIPTION)
     p.add_argument("--profile", required=True,
-                   help="device profile: a shipped name (orin, cpu-2core, ...) or a .toml path")
+                   help="device profile: a shipped name (orin, cpu-2core, ...), a .toml path, "
+                        "or auto (the shipped profile that matches this host)")
     p.add_argument("--bundle", metavar="DIR", help="bundle directory (default: the default bundle)")
     p.add_argument("--ticks", type=int, default=60, metavar="N",
                    help="ticks measured after warm-up (default 60)")
@@ -74,9 +75,9 @@ def profile_main(args) -> int:
     except (ImportError, ValueError, OSError) as e:
         return _err(f"cannot count the bundle's graphs: {e}")
     log = lambda msg: print(msg, file=sys.stderr, flush=True)   # progress off stdout
-    note = host_note(p.profile)
-    if note:
-        log(note)
+    for line in (p.profile_why, host_note(p.profile)):
+        if line:
+            log(line)
     collector = Collector(warmup_ticks=args.warmup_ticks)
     loop = Loop(p.stages, p.source, p.profile, cfg=p.bundle.config, tokenizer=p.tokenizer,
                 embeddings=p.bundle.embeddings, reasoning=not args.no_reasoning,

@@ -431,3 +431,32 @@ def host_matches(profile: Profile, host: HostFingerprint | None = None) -> bool:
     if h.machine != d.arch or h.tegra != d.tegra or h.cpu_count != d.cpu_cores:
         return False
     return not d.tegra or abs(h.memory_gb - d.memory_gb) <= 0.25 * d.memory_gb
+
+
+# ---- --profile auto -------------------------------------------------------------------
+
+AUTO = "auto"
+FALLBACK_BY_ARCH = {"x86_64": "cpu-2core", "aarch64": "orin"}   # nearest shipped device class
+
+
+def auto_profile(host: HostFingerprint | None = None) -> tuple[Profile, str]:
+    """The shipped profile whose device this host is, and one line saying why.
+
+    The first shipped profile (by name) that `host_matches` wins. When none does, the
+    nearest of this architecture (FALLBACK_BY_ARCH) is used and the line says so; an
+    architecture with no shipped profile is a ProfileError.
+    """
+    h = host or host_fingerprint()
+    seen = f"{h.machine}, {h.cpu_count} CPUs, {h.memory_gb:.0f} GiB" + (", Jetson" if h.tegra else "")
+    for name in list_profiles():
+        p = load_profile(name)
+        if host_matches(p, h):
+            return p, (f"profile auto: {name} ({p.device.name}): this host ({seen}) matches its "
+                       f"architecture, CPU count{' and memory' if p.device.tegra else ''}")
+    name = FALLBACK_BY_ARCH.get(h.machine)
+    if name is None:
+        raise ProfileError(f"profile auto: no shipped profile for this host ({seen}); name one "
+                           f"of {', '.join(list_profiles())} or a .toml path")
+    return load_profile(name), (f"profile auto: {name}: no shipped profile describes this host "
+                                f"({seen}); {name} is the nearest for {h.machine}, and its "
+                                f"times are this host's")

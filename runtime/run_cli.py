@@ -19,7 +19,8 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("run", help="run the real-time loop on a bundle",
                               description=DESCRIPTION)
     p.add_argument("--profile", required=True,
-                   help="device profile: a shipped name (orin, cpu-2core, ...) or a .toml path")
+                   help="device profile: a shipped name (orin, cpu-2core, ...), a .toml path, "
+                        "or auto (the shipped profile that matches this host)")
     p.add_argument("--bundle", metavar="DIR",
                    help="bundle directory (default: the one `dsdrive-edge quantize` builds)")
     p.add_argument("--source", default="synthetic", metavar="SPEC",
@@ -121,6 +122,7 @@ class Prepared:
     golden_errors: dict
     tokenizer: object
     source: object
+    profile_why: str | None = None      # --profile auto: which profile and why
 
 
 def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prepared:
@@ -130,10 +132,14 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
     from edge.sources import SourceError, open_source
     from edge.tokenizer import Tokenizer, TokenizerError
     from runtime.bundle import BundleError, load_bundle
-    from runtime.profiles import ProfileError, load_profile
+    from runtime.profiles import AUTO, ProfileError, auto_profile, load_profile
     from runtime.stages import OrtStages, golden_check
+    why = None
     try:
-        profile = load_profile(profile_name)
+        if profile_name == AUTO:
+            profile, why = auto_profile()
+        else:
+            profile = load_profile(profile_name)
     except ProfileError as e:
         raise SetupError(str(e)) from None
     bundle_dir = Path(bundle_arg) if bundle_arg else default_bundle_dir()
@@ -149,7 +155,7 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
         source = open_source(source_spec, profile.loop.tick_hz)
     except (BundleError, TokenizerError, SourceError, ValueError, OSError) as e:
         raise SetupError(str(e)) from None
-    return Prepared(profile, bundle_dir, bundle, stages, errors, tokenizer, source)
+    return Prepared(profile, bundle_dir, bundle, stages, errors, tokenizer, source, why)
 
 
 def _check_tokenizer(tok, bundle, error) -> None:
@@ -186,6 +192,8 @@ def run_main(args) -> int:
         return _err(str(e))
     profile, bundle, bundle_dir, stages = p.profile, p.bundle, p.bundle_dir, p.stages
     errors, tokenizer, source = p.golden_errors, p.tokenizer, p.source
+    if p.profile_why:
+        say(p.profile_why)
     say(f"bundle {bundle_dir} ({bundle.config.name}, "
         f"{', '.join(sorted({s.precision for s in bundle.stages.values()}))}); golden check ok "
         f"(max err {max(errors.values()):.2g})")

@@ -113,3 +113,15 @@ def test_host_matches():
     assert not host_matches(cpu, HostFingerprint("x86_64", 4, False, 23.5))
     assert not host_matches(orin, HostFingerprint("aarch64", 12, True, 30.0))   # AGX Orin 32GB
     assert isinstance(host_matches(cpu), bool)            # the real host, whatever it is
+
+
+def test_profile_auto_picks_the_matching_device_and_says_why():
+    from runtime.profiles import HostFingerprint, ProfileError, auto_profile
+    p, why = auto_profile(HostFingerprint("x86_64", 2, False, 23.5))
+    assert p.name == "cpu-2core" and "matches" in why
+    p, why = auto_profile(HostFingerprint("aarch64", 12, True, 61.4))   # AGX Orin 64GB MemTotal
+    assert p.name == "orin" and "memory" in why
+    p, why = auto_profile(HostFingerprint("x86_64", 16, False, 64.0))
+    assert p.name == "cpu-2core" and "nearest" in why and "16 CPUs" in why
+    with pytest.raises(ProfileError, match="no shipped profile"):
+        auto_profile(HostFingerprint("riscv64", 4, False, 8.0))
