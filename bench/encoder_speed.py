@@ -13,6 +13,11 @@ for calibration. ONNX files and profiles go to --work (default: a fresh dir unde
     python bench/encoder_speed.py --variants eager ort-fp32 --runs 20
     python bench/encoder_speed.py --profile                # + ORT per-op / per-node profile
     python bench/encoder_speed.py --threads 1 --allow-spinning 0   # steadiest on a busy host
+    python bench/encoder_speed.py --variants ort-int8-static-mha ov-fp32 ov-int8 --allow-spinning 0
+
+The ov-* variants run OpenVINO's CPU plugin (pip install openvino; ov-int8 also nncf) on
+the fp32 graph with BatchNorm folded (quantize.fold); each row also gives the resident
+memory its model added when it was loaded.
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import psutil
 import torch
 
 from edge.config import get_preset
@@ -128,6 +134,35 @@ def replace_sdpa_with_mha(b: Build, name: str) -> Path:
     return out
 
 
+def folded(b: Build, name: str) -> Path:
+    """fp32.onnx with Conv -> BatchNormalization folded (quantize.fold, as at export)."""
+    import onnx
+    from quantize.fold import fold_batchnorm
+    out = b.work / f"{name}.onnx"
+    if not out.exists():
+        model = onnx.load(str(b.work / "fp32.onnx"))
+        fold_batchnorm(model)
+        onnx.save(model, str(out))
+    return out
+
+
+def nncf_int8(b: Build, name: str) -> Path:
+    """NNCF post-training int8 of the folded graph, transformer preset (the default preset
+    loses too much: frame-token cosine 0.969 in the issue's exploration), embedding
+    Gathers left out (NNCF 3.4 needs it); saved as OpenVINO IR."""
+    import nncf
+    import openvino as ov
+    out = b.work / f"{name}.xml"
+    if not out.exists():
+        model = ov.Core().read_model(str(folded(b, "fp32-folded")))
+        names = [i.get_any_name() for i in model.inputs]
+        data = nncf.Dataset(b.calib, lambda f: {n: f[n] for n in names})
+        q = nncf.quantize(model, data, subset_size=len(b.calib), model_type=nncf.ModelType.TRANSFORMER,
+                          ignored_scope=nncf.IgnoredScope(types=["Gather"]))
+        ov.save_model(q, str(out))
+    return out
+
+
 WEIGHT_OPS = ["Conv", "MatMul", "Gemm"]
 MODELS = {   # name -> Build -> onnx path (fp32.onnx is exported by main first)
     "fp32": lambda b: b.work / "fp32.onnx",
@@ -139,6 +174,8 @@ MODELS = {   # name -> Build -> onnx path (fp32.onnx is exported by main first)
     "int8-dynamic": lambda b: int8_dynamic(b, "int8-dynamic", ["MatMul", "Gemm"]),
     "int8-dynamic-conv": lambda b: int8_dynamic(b, "int8-dynamic-conv",
                                                 ["MatMul", "Gemm", "Conv"]),
+    "fp32-folded": lambda b: folded(b, "fp32-folded"),
+    "int8-nncf": lambda b: nncf_int8(b, "int8-nncf"),
 }
 
 
@@ -152,7 +189,23 @@ class OrtVariant:
     note: str = ""
 
 
-VARIANTS: dict[str, OrtVariant | None] = {
+@dataclass(frozen=True)
+class OvVariant:
+    model: str                                   # key of MODELS
+    note: str = ""
+
+
+def ov_runner(path: Path, threads: int, feed: dict[str, np.ndarray]):
+    """OpenVINO CPU, latency hint, one stream: the settings a 2-core loop would use."""
+    import openvino as ov
+    compiled = ov.Core().compile_model(str(path), "CPU", {
+        "PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1})
+    req = compiled.create_infer_request()
+    inputs = {i.get_any_name(): feed[i.get_any_name()] for i in compiled.inputs}
+    return lambda: (req.infer(inputs), req.get_output_tensor(0).data.copy())[1]
+
+
+VARIANTS: dict[str, OrtVariant | OvVariant | None] = {
     "eager": None,                                # torch fp32 reference
     "ort-fp32": OrtVariant("fp32", note="ORT_ENABLE_ALL (NCHWc)"),
     "ort-fp32-nospin": OrtVariant("fp32", config={"session.intra_op.allow_spinning": "0"},
@@ -168,6 +221,8 @@ VARIANTS: dict[str, OrtVariant | None] = {
                                       note="QDQ quantizer defaults (Softmax, Concat, ... too)"),
     "ort-int8-dynamic": OrtVariant("int8-dynamic", note="dynamic, MatMul/Gemm (convs fp32)"),
     "ort-int8-dynamic-conv": OrtVariant("int8-dynamic-conv", note="dynamic, + Conv (ConvInteger)"),
+    "ov-fp32": OvVariant("fp32-folded", note="OpenVINO CPU fp32, BN folded"),
+    "ov-int8": OvVariant("int8-nncf", note="OpenVINO CPU, NNCF int8 (transformer preset)"),
 }
 LEVELS = {"basic": "ORT_ENABLE_BASIC", "extended": "ORT_ENABLE_EXTENDED",
           "all": "ORT_ENABLE_ALL"}
@@ -237,12 +292,18 @@ def main() -> None:
             runners[name] = lambda: enc(*targs).numpy()
             notes[name] = "torch fp32 (reference)"
             continue
-        t = time.perf_counter()
+        t, rss0 = time.perf_counter(), psutil.Process().memory_info().rss
         path = MODELS[v.model](build)
-        sess = session(path, v, args.threads, spinning=args.allow_spinning)
-        print(f"{name}: {path.name} ready in {time.perf_counter() - t:.0f} s", flush=True)
-        runners[name] = lambda s=sess: s.run(None, feed)[0]
-        notes[name] = v.note
+        if isinstance(v, OvVariant):
+            runners[name] = ov_runner(path, args.threads, feed)
+        else:
+            sess = session(path, v, args.threads, spinning=args.allow_spinning)
+            runners[name] = lambda s=sess: s.run(None, feed)[0]
+        runners[name]()                     # first run: lazily packed weights counted too
+        grew = (psutil.Process().memory_info().rss - rss0) / 2**20
+        print(f"{name}: {path.name} ready in {time.perf_counter() - t:.0f} s, resident "
+              f"+{grew:.0f} MB", flush=True)
+        notes[name] = f"{v.note}; +{grew:.0f} MB resident"
 
     times, cpu, errs = collections.defaultdict(list), collections.defaultdict(list), {}
     with torch.no_grad():
@@ -273,7 +334,7 @@ def main() -> None:
     if args.profile:
         for name in args.variants:
             v = VARIANTS[name]
-            if v is None:
+            if not isinstance(v, OrtVariant):
                 continue
             print(f"\nprofile {name}:")
             sess = session(MODELS[v.model](build), v, args.threads,
