@@ -126,6 +126,15 @@ class WeightOnly:
         return out
 
 
+# 7-bit weights in the u8 x s8 int8 passes. x86 CPUs without VNNI (AVX2, AVX-512F alone)
+# multiply u8 x s8 with VPMADDUBSW, whose int16 pair sums saturate at full-range weights:
+# on a 2-core AMD EPYC (AVX2) the tiny encoder's static int8 graph was 0.41 of its output
+# scale off PyTorch, and the smol default bundle's waypoints 0.36 m (p99) off fp32, against
+# 0.07 m on an AVX-512 VNNI host. A bundle is built once and runs on either kind of CPU,
+# so every bundle pays the one bit (onnxruntime's quantization guide: reduce_range).
+REDUCE_RANGE = True
+
+
 @dataclass(frozen=True)
 class StaticInt8:
     """Static QDQ int8 with calibrated activation ranges (per-channel weights)."""
@@ -134,6 +143,7 @@ class StaticInt8:
     activation_type: str = "QUInt8"
     weight_type: str = "QInt8"
     per_channel: bool = True
+    reduce_range: bool = REDUCE_RANGE
     exclude: tuple[str, ...] = ()
 
     def settings(self, n_frames: int) -> dict:
@@ -141,7 +151,7 @@ class StaticInt8:
                 "calibration": {"method": self.calibrate_method, "frames": n_frames,
                                 "source": "SyntheticSource"},
                 "activations": self.activation_type, "weights": self.weight_type,
-                "per_channel": self.per_channel, "reduce_range": False}
+                "per_channel": self.per_channel, "reduce_range": self.reduce_range}
 
 
 @dataclass(frozen=True)
@@ -149,11 +159,13 @@ class DynamicInt8:
     """Dynamic int8: weights per-channel int8 offline, activations quantized per call."""
     op_types: tuple[str, ...] = ("MatMul", "Gather")
     per_channel: bool = True
+    reduce_range: bool = REDUCE_RANGE
     exclude: tuple[str, ...] = ()
 
     def settings(self) -> dict:
         return {"method": "dynamic int8 (MatMulInteger)", "ops": list(self.op_types),
-                "weights": "QInt8", "per_channel": self.per_channel, "reduce_range": False,
+                "weights": "QInt8", "per_channel": self.per_channel,
+                "reduce_range": self.reduce_range,
                 "matmul_const_b_only": True}
 
 
@@ -295,7 +307,7 @@ def apply_dynamic_int8(model: onnx.ModelProto, cfg: DynamicInt8, workdir: Path) 
     src, dst = workdir / "dyn_in.onnx", workdir / "dyn_out.onnx"
     save_model(model, src)
     quantize_dynamic(str(src), str(dst), op_types_to_quantize=list(cfg.op_types),
-                     per_channel=cfg.per_channel, reduce_range=False,
+                     per_channel=cfg.per_channel, reduce_range=cfg.reduce_range,
                      weight_type=QuantType.QInt8, use_external_data_format=True,
                      nodes_to_exclude=_nodes_with_weights(model, cfg.op_types, cfg.exclude),
                      # every float in our graphs is fp32; onnx's shape inference stops at
@@ -336,7 +348,7 @@ def apply_static_int8(model: onnx.ModelProto, cfg: StaticInt8, ctx: QuantContext
     quantize_static(
         str(src), str(dst), reader, quant_format=QuantFormat.QDQ,
         op_types_to_quantize=list(cfg.op_types), per_channel=cfg.per_channel,
-        reduce_range=False, activation_type=getattr(QuantType, cfg.activation_type),
+        reduce_range=cfg.reduce_range, activation_type=getattr(QuantType, cfg.activation_type),
         weight_type=getattr(QuantType, cfg.weight_type),
         nodes_to_exclude=_nodes_with_weights(model, cfg.op_types, cfg.exclude),
         use_external_data_format=True,
