@@ -3,7 +3,7 @@
 The manifest follows docs/design.md exactly; every file but the manifest is listed in
 `files` with its sha256 and size, external-data files included. The directory is written
 next to its final place and renamed into it, so a crash never leaves a half bundle where
-`run` looks for one.
+`run` looks for one. Only a bundle this writer made is ever replaced (`check_out_dir`).
 """
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ import datetime as _dt
 import json
 import os
 import shutil
+import tempfile
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -125,11 +127,92 @@ def _jsonable(obj):
     return obj
 
 
+def _nearest_existing(path: Path) -> Path:
+    while not os.path.lexists(path) and path != path.parent:
+        path = path.parent
+    return path
+
+
+def is_our_bundle(path: Path) -> bool:
+    """A directory this writer made: a manifest of our format, and nothing in it that the
+    manifest does not list (a file a user added is not ours to delete)."""
+    if path.is_symlink() or not path.is_dir():
+        return False
+    try:
+        manifest = json.loads((path / MANIFEST).read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return False
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT \
+            or not isinstance(manifest.get("files"), dict):
+        return False
+    listed = {MANIFEST, *map(str, manifest["files"])}
+    dirs = {p.parent.as_posix() for p in map(Path, listed)} - {"."}
+    for p in path.rglob("*"):
+        rel = p.relative_to(path).as_posix()
+        if p.is_symlink() or not (rel in listed and p.is_file() or rel in dirs and p.is_dir()):
+            return False
+    return True
+
+
+def check_out_dir(out_dir: Path) -> None:
+    """Raise BundleWriteError unless a bundle can go to out_dir without losing anything.
+
+    Accepted: a path that does not exist yet under a writable directory (parents are
+    created), an empty directory, or a bundle this writer made (replaced). Refused: a
+    file, a symlink, any other directory (never deleted or overwritten), a place that
+    cannot be written. Called by `quantize` before any work and again before the swap.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.is_symlink():
+        raise BundleWriteError(f"--out {out_dir}: is a symlink; give the directory itself")
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise BundleWriteError(f"--out {out_dir}: exists and is not a directory")
+        if any(out_dir.iterdir()) and not is_our_bundle(out_dir):
+            raise BundleWriteError(f"--out {out_dir}: exists and is not a bundle written by "
+                                   f"dsdrive-edge (refusing to replace it; give a new or "
+                                   f"empty directory)")
+    base = _nearest_existing(out_dir.parent if out_dir.parent != out_dir else out_dir)
+    if not base.is_dir():
+        raise BundleWriteError(f"--out {out_dir}: {base} is not a directory")
+    try:                                # a real probe: os.access says yes to root
+        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
+    except OSError as e:
+        raise BundleWriteError(f"--out {out_dir}: cannot write in {base} "
+                               f"({e.strerror or e})") from None
+
+
+def swap_in(new: Path, out_dir: Path) -> None:
+    """Put the finished directory `new` at out_dir with renames only.
+
+    An old bundle of ours is first renamed aside (`.NAME.old-…`, same parent), the new one
+    renamed into place, and only then the old one removed; if the second rename fails the
+    old one is put back. A crash between the two renames leaves the old bundle, whole, in
+    `.NAME.old-…` and no bundle at out_dir (never a half one).
+    """
+    check_out_dir(out_dir)              # again: the directory may have changed meanwhile
+    if not out_dir.exists():
+        os.rename(new, out_dir)
+        return
+    if not any(out_dir.iterdir()):
+        os.rename(new, out_dir)         # onto an empty directory: atomic replace
+        return
+    old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:12]}"
+    os.rename(out_dir, old)
+    try:
+        os.rename(new, out_dir)
+    except BaseException:
+        os.rename(old, out_dir)
+        raise
+    shutil.rmtree(old)                  # checked above: only files of our manifest
+
+
 def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArtifact],
                  embed_tokens: np.ndarray, tokenizer, golden: dict[str, np.ndarray],
                  golden_tolerance: dict[str, float], weights: dict[str, str],
                  accuracy: dict, overwrite: bool = True) -> Path:
-    """Write the bundle into out_dir (replaced whole when overwrite). Returns out_dir.
+    """Write the bundle into out_dir (an old bundle of ours there is replaced whole when
+    overwrite; anything else there is refused, see check_out_dir). Returns out_dir.
 
     tokenizer: an object with `save(path)` (edge.tokenizer.Tokenizer) or the path of a
     tokenizer.json to copy. golden: {"{stage}.in.{name}" | "{stage}.out.{name}": array}.
@@ -150,11 +233,11 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
     if tuple(embed_tokens.shape) != (vocab, dim):
         raise BundleWriteError(f"embed_tokens shape {embed_tokens.shape} is not ({vocab}, {dim})")
 
+    check_out_dir(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
+    # Beside its final place (same file system, so the swap is a rename), under a name
+    # no one else uses: nothing that was there is touched.
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
         manifest_stages = {}
         for name in STAGES:
@@ -196,9 +279,7 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
             "accuracy": _jsonable(accuracy),
         }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
+        swap_in(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

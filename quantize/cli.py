@@ -1,6 +1,7 @@
 """`dsdrive-edge quantize`: export the model in stages, quantize, report, write a bundle.
 
-Exit codes: 0 written and verified; 2 a usage error (bad preset / precision / weights);
+Exit codes: 0 written and verified; 2 a usage error (bad preset / precision / weights / --out
+/ a number out of range), refused before any work;
 1 quantize could not make the bundle (export, accuracy over --max-waypoint-error, write).
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ DESCRIPTION = ("Export the DSDrive model in four stages (encoder, backbone, plan
 PRECISION_HELP = ("a mix (fp32 | int8 | int4 | default) and/or STAGE=PRECISION items, "
                   "comma-separated, e.g. 'int8', 'default,backbone=int4', "
                   "'encoder=int8,reason=fp32' (default: default)")
+MAX_FRAMES_ARG = 10_000        # --eval-frames / --eval-instructions / --calib-frames
 
 
 def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
@@ -133,12 +135,22 @@ def quantize_main(args) -> int:
         return 2
     for n, v in (("--eval-frames", args.eval_frames), ("--eval-instructions", args.eval_instructions),
                  ("--calib-frames", args.calib_frames)):
-        if v < 1:
-            print(f"dsdrive-edge quantize: {n} must be >= 1, got {v}", file=err)
+        if not 1 <= v <= MAX_FRAMES_ARG:
+            print(f"dsdrive-edge quantize: {n} must be in 1..{MAX_FRAMES_ARG}, got {v}", file=err)
             return 2
+    if args.max_waypoint_error is not None and not 0 <= args.max_waypoint_error <= 1000:
+        print(f"dsdrive-edge quantize: --max-waypoint-error must be a finite number of metres "
+              f"in [0, 1000], got {args.max_waypoint_error}", file=err)
+        return 2
+    from quantize.bundle_writer import BundleWriteError, check_out_dir
     from quantize.pipeline import QuantizeError, QuantizeOptions, build_bundle
     from edge.weights.checkpoint import CheckpointError
     out = _out_dir(args, args.preset)
+    try:
+        check_out_dir(out)              # before a minute of export, not after
+    except BundleWriteError as e:
+        print(f"dsdrive-edge quantize: {e}", file=err)
+        return 2
     opts = QuantizeOptions(preset=args.preset, weights=weights, precision=precision, out=out,
                            eval_episodes=args.eval_instructions, eval_frames=args.eval_frames,
                            calib_frames=args.calib_frames,

@@ -116,7 +116,7 @@ def build_bundle(opts: QuantizeOptions,
     transient line inside a step.
     """
     from edge.model.build import build_model
-    from quantize.bundle_writer import StageArtifact, write_bundle
+    from quantize.bundle_writer import BundleWriteError, StageArtifact, write_bundle
     from quantize.export import export_stage
     from quantize.precision import QuantContext, quantize_stage
     from quantize.report import OrtSide, TorchSide, calibration_feeds, compare, eval_data, run_side
@@ -190,9 +190,12 @@ def build_bundle(opts: QuantizeOptions,
         with step("write", f"writing the bundle to {opts.out}"):
             golden, tol = golden_set(final_paths, specs, feeds, torch_outs, precisions)
             arts = {n: StageArtifact(final_paths[n], precisions[n], settings[n]) for n in STAGES}
-            write_bundle(Path(opts.out), cfg=cfg, stages=arts, embed_tokens=table,
-                         tokenizer=tokenizer, golden=golden, golden_tolerance=tol,
-                         weights=provenance, accuracy=report)
+            try:
+                write_bundle(Path(opts.out), cfg=cfg, stages=arts, embed_tokens=table,
+                             tokenizer=tokenizer, golden=golden, golden_tolerance=tol,
+                             weights=provenance, accuracy=report)
+            except (BundleWriteError, OSError) as e:
+                raise QuantizeError(f"writing the bundle to {opts.out}: {e}") from None
         with step("verify", "verifying the written bundle (runtime.bundle.load_bundle)"):
             from runtime.bundle import BundleError, load_bundle
             try:
