@@ -5,7 +5,9 @@ quantize/ and profiles/. This module imports no torch, so the runtime can read i
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+import math
+import typing
+from dataclasses import asdict, dataclass, field, fields, replace
 
 # Sensor geometry (MODEL_SPEC section 2). Fixed for every preset: the runtime's
 # preprocessing and the ONNX stage shapes depend on it.
@@ -149,18 +151,142 @@ class ModelConfig:
 
     @staticmethod
     def from_dict(d: dict) -> "ModelConfig":
-        bb = dict(d["backbone"])
-        if bb.get("rope_scaling") is not None:
-            bb["rope_scaling"] = Llama3RopeScaling(**bb["rope_scaling"])
-        tup = lambda sub: {k: tuple(v) if isinstance(v, list) else v for k, v in sub.items()}
-        return ModelConfig(
-            name=d["name"],
-            vision=VisionConfig(**tup(d["vision"])),
-            qformer=QFormerConfig(**d["qformer"]),
-            backbone=BackboneConfig(**bb),
-            reasoning=ReasoningConfig(**d["reasoning"]),
-            history=HistoryConfig(**d["history"]),
-        )
+        """Build from `to_dict()`'s layout, checked: ConfigError names the first bad field
+        (`backbone.n_heads`), for a wrong type, a value out of LIMITS or a broken
+        cross-field rule (see `check_config`). Every field is required, none unknown."""
+        cfg = _build(ModelConfig, d, "")
+        check_config(cfg)
+        return cfg
+
+
+class ConfigError(ValueError):
+    """A model config that cannot be used; the message names the field (`history.stride`)."""
+
+
+# Sane ranges, inclusive, for every number a config holds (a manifest is untrusted input:
+# these also bound what the runtime preallocates). Ints not named: 1..MAX_INT.
+MAX_INT = 1 << 16
+LIMITS: dict[str, tuple[float, float]] = {
+    "backbone.vocab_size": (2, 1 << 20),
+    "backbone.n_layers": (1, 256), "reasoning.n_layers": (1, 256),
+    "qformer.n_layers": (1, 256), "vision.enc_layers": (0, 64), "vision.dec_layers": (1, 64),
+    "history.max_frames": (1, 100_000), "qformer.max_positions": (1, 1 << 20),
+    "backbone.rope_scaling.original_max_positions": (1, 1 << 24),
+    "backbone.rope_theta": (1.0, 1e9), "reasoning.rope_theta": (1.0, 1e9),
+    "backbone.norm_eps": (1e-30, 0.1), "reasoning.norm_eps": (1e-30, 0.1),
+    "qformer.ln_eps": (1e-30, 0.1),
+    "reasoning.repeat_penalty": (0.01, 100.0), "history.end_threshold": (0.0, 1.0),
+    "backbone.rope_scaling.factor": (1e-3, 1e3),
+    "backbone.rope_scaling.low_freq_factor": (1e-3, 1e3),
+    "backbone.rope_scaling.high_freq_factor": (1e-3, 1e3),
+    "vision.x_range": (-1000.0, 1000.0), "vision.y_range": (-1000.0, 1000.0),
+}
+
+
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _build(cls, d, where: str):
+    """cls(**d) with every field type-checked; nested dataclasses built in turn."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where.rstrip('.') or 'model'} must be an object, got "
+                          f"{type(d).__name__}")
+    names = [f.name for f in fields(cls)]
+    unknown = [k for k in d if k not in names]
+    if unknown:
+        raise ConfigError(f"{where}{unknown[0]} is not a field (known: {', '.join(names)})")
+    hints, values = _hints(cls), {}
+    for name in names:
+        if name not in d:
+            raise ConfigError(f"{where}{name} is missing")
+        values[name] = _value(hints[name], d[name], where + name)
+    return cls(**values)
+
+
+def _value(kind, v, where: str):
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if v is None and type(None) in args:
+            return None
+        kind = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if hasattr(kind, "__dataclass_fields__"):
+        return _build(kind, v, where + ".")
+    if origin is tuple:
+        if not isinstance(v, (list, tuple)) or not v or len(v) > 16:
+            raise ConfigError(f"{where} must be a list of 1 to 16 numbers, got {v!r:.60}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_number(args[0], x, where) for x in v)
+        if len(v) != len(args):
+            raise ConfigError(f"{where} must have {len(args)} items, got {len(v)}")
+        return tuple(_number(a, x, where) for a, x in zip(args, v))
+    if kind is str:
+        if not isinstance(v, str) or not v.strip() or len(v) > 200:
+            raise ConfigError(f"{where} must be a non-empty string, got {v!r:.60}")
+        return v
+    if kind is bool:
+        if not isinstance(v, bool):
+            raise ConfigError(f"{where} must be true or false, got {v!r:.60}")
+        return v
+    return _number(kind, v, where)
+
+
+def _number(kind, v, where: str):
+    if kind is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(f"{where} must be an integer, got {v!r:.60}")
+        lo, hi = LIMITS.get(where, (1, MAX_INT))
+    elif kind is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"{where} must be a finite number, got {v!r:.60}")
+        v = float(v)
+        lo, hi = LIMITS.get(where, (-1e9, 1e9))
+    else:
+        raise AssertionError(kind)
+    if not lo <= v <= hi:
+        raise ConfigError(f"{where} must be in [{lo:g}, {hi:g}], got {v!r}")
+    return v
+
+
+def _divides(a: int, b: int, what: str) -> None:
+    if b % a:
+        raise ConfigError(what)
+
+
+def check_config(cfg: "ModelConfig") -> None:
+    """Cross-field rules the model's shapes rely on (ConfigError naming the fields)."""
+    v, q, bb, r, h = cfg.vision, cfg.qformer, cfg.backbone, cfg.reasoning, cfg.history
+    _divides(v.n_heads, v.d_model, "vision.d_model must be a multiple of vision.n_heads")
+    _divides(q.n_heads, q.hidden, "qformer.hidden must be a multiple of qformer.n_heads")
+    if q.n_query != TOKENS_PER_FRAME:
+        raise ConfigError(f"qformer.n_query must be {TOKENS_PER_FRAME} (tokens per frame)")
+    for sec, heads, kv in (("backbone", bb.n_heads, bb.n_kv_heads),
+                           ("reasoning", r.n_heads, r.n_kv_heads)):
+        _divides(heads, bb.dim, f"backbone.dim must be a multiple of {sec}.n_heads")
+        _divides(kv, heads, f"{sec}.n_heads must be a multiple of {sec}.n_kv_heads")
+        if (bb.dim // heads) % 2:
+            raise ConfigError(f"backbone.dim / {sec}.n_heads must be even (RoPE pairs)")
+    if len(v.resnet_layers) != len(v.resnet_widths):
+        raise ConfigError("vision.resnet_layers and vision.resnet_widths must have one item "
+                          "per stage each")
+    if len(v.lidar_channels) != len(v.lidar_layers):
+        raise ConfigError("vision.lidar_channels and vision.lidar_layers must have one item "
+                          "per block each")
+    for name, (lo, hi) in (("x_range", v.x_range), ("y_range", v.y_range)):
+        if not lo < hi:
+            raise ConfigError(f"vision.{name} must be (low, high) with low < high")
+    if not 1 <= v.bev_size <= v.grid_size or v.bev_size % v.bev_pool:
+        raise ConfigError("vision.bev_size must fit the BEV grid and be a multiple of "
+                          "vision.bev_pool")
+    if v.bev_pool ** 2 + v.n_light_queries + v.n_waypoint_queries != VISUAL_TOKENS:
+        raise ConfigError(f"vision: bev_pool^2 + n_light_queries + "
+                          f"n_waypoint_queries must be {VISUAL_TOKENS} visual tokens")
+    rs = bb.rope_scaling
+    if rs is not None and not rs.low_freq_factor < rs.high_freq_factor:
+        raise ConfigError("backbone.rope_scaling.low_freq_factor must be below high_freq_factor")
+    if h.max_frames < h.stride:
+        raise ConfigError("history.max_frames must be at least history.stride")
 
 
 SMOL = ModelConfig(name="smol")

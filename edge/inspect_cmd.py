@@ -54,10 +54,11 @@ def inspect_main(args) -> int:
         from runtime.bundle import BundleError, describe_bundle, load_bundle
         try:
             bundle = load_bundle(Path(args.bundle))
+            text = json.dumps(bundle.manifest, indent=2) if args.json else describe_bundle(bundle)
         except BundleError as e:
             print(f"dsdrive-edge inspect: {e}", file=sys.stderr)
             return 2
-        print(json.dumps(bundle.manifest, indent=2) if args.json else describe_bundle(bundle))
+        print(text)
         return 0
     from edge.config import DEFAULT_PRESET, PRESETS
     preset = args.preset or DEFAULT_PRESET

@@ -17,14 +17,17 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import mmap
 import re
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import numpy as np
 
-from edge.config import ModelConfig
+from edge.config import ConfigError, ModelConfig
 from quantize.spec import STAGES, TensorSpec, stage_specs
 
 FORMAT = "dsdrive-edge-bundle"
@@ -34,6 +37,13 @@ TOKENIZER_CONFIG = "tokenizer_config.json"   # beside tokenizer.json (edge.token
 REQUIRED_KEYS = ("format", "version", "preset", "model", "stages", "embeddings", "tokenizer",
                  "golden", "files")
 # onnxruntime NodeArg.type -> numpy dtype name
+MANIFEST_MAX_BYTES = 16 << 20         # a real manifest is a few KB
+MANIFEST_MAX_DEPTH = 32               # nesting of objects and lists (ours: 6)
+TENSOR_MAX_BYTES = 4 << 30            # one I/O tensor of the table (smol's KV cache: 12 MB)
+GOLDEN_MAX_BYTES = 1 << 30            # one golden array (the table's shape bounds it first)
+MAX_TOLERANCE = 1e3                   # golden atol; see also golden_check's relative rule
+NPY_MAGIC = b"\x93NUMPY"
+ZIP_MAGIC = b"PK\x03\x04"
 ORT_TYPES = {"tensor(float)": "float32", "tensor(float16)": "float16",
              "tensor(double)": "float64", "tensor(int64)": "int64", "tensor(int32)": "int32",
              "tensor(int8)": "int8", "tensor(uint8)": "uint8", "tensor(bool)": "bool"}
@@ -91,8 +101,8 @@ def load_bundle(root: str | Path, verify_hashes: bool = True) -> Bundle:
     files = _check_files(root, real_root, manifest["files"], verify_hashes)
     try:
         cfg = ModelConfig.from_dict(manifest["model"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise BundleError(f"{root / MANIFEST}: model config unreadable ({type(e).__name__}: {e})") from None
+    except ConfigError as e:
+        raise BundleError(f"{root / MANIFEST}: model.{e}") from None
     stages = _read_stages(root, real_root, manifest["stages"], files, cfg)
     emb = _read_embeddings(root, real_root, manifest["embeddings"], files, cfg)
     tok = _listed(root, real_root, manifest["tokenizer"], files, "tokenizer")
@@ -105,9 +115,10 @@ def load_bundle(root: str | Path, verify_hashes: bool = True) -> Bundle:
     golden_path = _listed(root, real_root, golden["file"], files, "golden")
     tol = golden.get("tolerance", {})
     if not isinstance(tol, dict) or set(tol) != set(STAGES) or not all(
-            isinstance(v, (int, float)) and v >= 0 for v in tol.values()):
-        raise BundleError(f"{root / MANIFEST}: golden tolerance must give an atol >= 0 for each "
-                          f"of {', '.join(STAGES)}")
+            isinstance(v, (int, float)) and not isinstance(v, bool)
+            and 0 <= v <= MAX_TOLERANCE for v in tol.values()):
+        raise BundleError(f"{root / MANIFEST}: golden tolerance must give a finite atol in "
+                          f"[0, {MAX_TOLERANCE:g}] for each of {', '.join(STAGES)}")
     return Bundle(root=root, manifest=manifest, config=cfg, stages=stages, embeddings=emb,
                   tokenizer_path=tok, golden_path=golden_path,
                   tolerance={k: float(v) for k, v in tol.items()})
@@ -137,14 +148,60 @@ def check_session_io(entry: StageEntry, session) -> None:
 
 # --- manifest and files --------------------------------------------------------------
 
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a number JSON allows")
+
+
+def _finite_float(text: str) -> float:
+    x = float(text)
+    if not math.isfinite(x):            # 1e999 reads as inf
+        raise ValueError(f"{text} is not a finite number")
+    return x
+
+
+def _depth(obj) -> int:
+    """Nesting depth of JSON values, walked without recursion."""
+    deepest, todo = 0, [(obj, 1)]
+    while todo:
+        x, d = todo.pop()
+        if isinstance(x, (dict, list)):
+            deepest = max(deepest, d)
+            if d <= MANIFEST_MAX_DEPTH:
+                todo.extend((v, d + 1) for v in (x.values() if isinstance(x, dict) else x))
+    return deepest
+
+
+def parse_manifest_text(text: str, path: Path) -> object:
+    """json.loads, strict: NaN, Infinity and 1e999 refused, nesting and size bounded."""
+    if len(text) > MANIFEST_MAX_BYTES:
+        raise BundleError(f"{path}: {len(text)} bytes, more than a manifest can be "
+                          f"({MANIFEST_MAX_BYTES >> 20} MB)")
+    try:
+        value = json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+    except RecursionError:
+        raise BundleError(f"{path}: not valid JSON (nested too deep)") from None
+    except ValueError as e:             # JSONDecodeError, a non-finite number, a 5000-digit int
+        raise BundleError(f"{path}: not valid JSON ({str(e).splitlines()[0]})") from None
+    if _depth(value) > MANIFEST_MAX_DEPTH:
+        raise BundleError(f"{path}: nested deeper than {MANIFEST_MAX_DEPTH} levels")
+    return value
+
+
 def _read_manifest(root: Path) -> dict:
+    real_root = root.resolve()
     path = root / MANIFEST
     if not path.is_file():
         raise BundleError(f"{path}: missing (not a bundle, or an unfinished one)")
+    safe_path(root, real_root, MANIFEST, "manifest")   # a symlink out of the bundle: refused
     try:
-        manifest = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise BundleError(f"{path}: not valid JSON ({e})") from None
+        with open(path, "rb") as f:
+            raw = f.read(MANIFEST_MAX_BYTES + 1)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise BundleError(f"{path}: not valid JSON (not UTF-8)") from None
+    except OSError as e:
+        raise BundleError(f"{path}: unreadable ({e.strerror or e})") from None
+    manifest = parse_manifest_text(text, path)
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         got = manifest.get("format") if isinstance(manifest, dict) else None
         raise BundleError(f"{path}: format {got!r} is not {FORMAT!r}")
@@ -159,6 +216,15 @@ def _read_manifest(root: Path) -> dict:
         raise BundleError(f"{path}: missing keys {', '.join(missing)}")
     if not isinstance(manifest["files"], dict) or not isinstance(manifest["stages"], dict):
         raise BundleError(f"{path}: files and stages must be objects")
+    for key in ("weights", "versions"):
+        if not isinstance(manifest.get(key, {}), dict) or not all(
+                isinstance(v, str) for v in manifest.get(key, {}).values()):
+            raise BundleError(f"{path}: {key} must be an object of strings")
+    for key in ("created", "preset"):
+        if not isinstance(manifest.get(key, ""), str):
+            raise BundleError(f"{path}: {key} must be a string")
+    if not isinstance(manifest.get("accuracy", {}), dict):
+        raise BundleError(f"{path}: accuracy must be an object")
     return manifest
 
 
@@ -193,9 +259,12 @@ def _check_files(root: Path, real_root: Path, files: dict, verify_hashes: bool) 
     out = {}
     for rel, meta in files.items():
         path = safe_path(root, real_root, rel, "file")
-        if not isinstance(meta, dict) or not isinstance(meta.get("bytes"), int) \
-                or not isinstance(meta.get("sha256"), str):
-            raise BundleError(f"{root / MANIFEST}: files[{rel!r}] needs bytes and sha256")
+        size_ok = isinstance(meta, dict) and isinstance(meta.get("bytes"), int) \
+            and not isinstance(meta.get("bytes"), bool) and meta["bytes"] >= 0
+        if not size_ok or not isinstance(meta.get("sha256"), str) \
+                or not re.fullmatch(r"[0-9a-fA-F]{64}", meta["sha256"]):
+            raise BundleError(f"{root / MANIFEST}: files[{rel!r}] needs bytes (an integer >= 0) "
+                              f"and sha256 (64 hex digits)")
         if not path.is_file():
             raise BundleError(f"{path}: missing (listed in the manifest)")
         size = path.stat().st_size
@@ -216,11 +285,33 @@ def _listed(root: Path, real_root: Path, rel: object, files: dict[str, Path], wh
     return path
 
 
+def _spec(r: object) -> TensorSpec | None:
+    if not isinstance(r, dict) or not isinstance(r.get("name"), str) \
+            or not isinstance(r.get("dtype"), str) or not isinstance(r.get("shape"), list):
+        return None
+    shape = r["shape"]
+    if not all(isinstance(x, str) or isinstance(x, int) and not isinstance(x, bool) and x >= 0
+               for x in shape):
+        return None
+    return TensorSpec(r["name"], r["dtype"], tuple(shape))
+
+
 def _specs(rows: object, where: str) -> tuple[TensorSpec, ...]:
-    try:
-        return tuple(TensorSpec(r["name"], r["dtype"], tuple(r["shape"])) for r in rows)
-    except (KeyError, TypeError) as e:
-        raise BundleError(f"{where}: I/O rows need name, dtype, shape ({e})") from None
+    """The I/O rows of one side, each {name: str, dtype: str, shape: [int >= 0 | str]}."""
+    specs = [_spec(r) for r in rows] if isinstance(rows, list) else [None]
+    if None in specs:
+        raise BundleError(f"{where}: I/O rows need name, dtype and shape (a list of sizes "
+                          f"and symbols)")
+    return tuple(specs)
+
+
+def _check_tensor_sizes(specs: tuple[TensorSpec, ...], where: str) -> None:
+    """Bound what the runtime preallocates from the table (symbolic dims count as 1)."""
+    for t in specs:
+        n = math.prod(x for x in t.shape if isinstance(x, int)) * 4
+        if n > TENSOR_MAX_BYTES:
+            raise BundleError(f"{where}: tensor {t.name} {list(t.shape)} is over "
+                              f"{TENSOR_MAX_BYTES >> 30} GB")
 
 
 def _read_stages(root, real_root, stages: dict, files, cfg: ModelConfig) -> dict[str, StageEntry]:
@@ -235,8 +326,13 @@ def _read_stages(root, real_root, stages: dict, files, cfg: ModelConfig) -> dict
         where = f"{root / MANIFEST}: stage {name}"
         if not isinstance(st, dict) or "file" not in st:
             raise BundleError(f"{where}: needs file, inputs, outputs")
+        if not isinstance(st.get("quantization", {}), dict):
+            raise BundleError(f"{where}: quantization must be an object")
+        if not isinstance(st.get("precision"), str) or not st["precision"].strip():
+            raise BundleError(f"{where}: precision must be a string (fp32, int8, int4)")
         path = _listed(root, real_root, st["file"], files, f"stage {name}")
         inputs, outputs = _specs(st.get("inputs"), where), _specs(st.get("outputs"), where)
+        _check_tensor_sizes(inputs + outputs, where)
         want = design[name]
         for side, have, exp in (("inputs", inputs, want.inputs), ("outputs", outputs, want.outputs)):
             if not _same_table(have, exp):
@@ -244,7 +340,7 @@ def _read_stages(root, real_root, stages: dict, files, cfg: ModelConfig) -> dict
                                   f"design table {[t.to_dict() for t in exp]} for preset "
                                   f"{cfg.name!r}")
         data = tuple(_external_data(root, real_root, path, files))
-        out[name] = StageEntry(name=name, path=path, precision=str(st.get("precision", "?")),
+        out[name] = StageEntry(name=name, path=path, precision=st["precision"],
                                quantization=dict(st.get("quantization") or {}),
                                inputs=inputs, outputs=outputs, data_files=data)
     return out
@@ -268,16 +364,98 @@ def _read_embeddings(root, real_root, emb: dict, files, cfg: ModelConfig) -> np.
         raise BundleError(f"{root / MANIFEST}: embeddings must be {{file, dtype, shape}}")
     path = _listed(root, real_root, emb["file"], files, "embeddings")
     try:
-        table = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError) as e:
-        raise BundleError(f"{path}: not a readable .npy ({e})") from None
+        with open(path, "rb") as f:
+            shape, dtype, offset = read_npy_header(f)
+        size = path.stat().st_size
+    except (ValueError, OSError, EOFError) as e:
+        raise BundleError(f"{path}: not a readable .npy ({_first_line(e)})") from None
     want = (cfg.backbone.vocab_size, cfg.backbone.dim)
-    if table.shape != want or list(table.shape) != list(emb.get("shape", [])) \
-            or table.dtype.name != emb.get("dtype") or table.dtype.name not in ("float32", "float16"):
-        raise BundleError(f"{path}: {table.dtype.name} {list(table.shape)}, the manifest says "
+    if shape != want or list(shape) != emb.get("shape") \
+            or dtype.name != emb.get("dtype") or dtype.name not in ("float32", "float16"):
+        raise BundleError(f"{path}: {dtype.name} {list(shape)}, the manifest says "
                           f"{emb.get('dtype')} {emb.get('shape')} and the model {list(want)} "
                           f"(float32 or float16)")
-    return table
+    if size != offset + math.prod(shape) * dtype.itemsize:
+        raise BundleError(f"{path}: not a readable .npy ({size} bytes, the header needs "
+                          f"{offset + math.prod(shape) * dtype.itemsize})")
+    # The exact format checked above: mapped as raw rows, never sniffed by np.load.
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape)
+
+
+# --- .npy and .npz, read by their exact format ----------------------------------------
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def read_npy_header(f) -> tuple[tuple[int, ...], np.dtype, int]:
+    """(shape, dtype, data offset) of the .npy at f's position; ValueError unless it is a
+    C-order .npy of plain numbers (a zip, a pickle or an object dtype is refused)."""
+    start = f.tell()
+    magic = f.read(len(NPY_MAGIC))
+    if magic != NPY_MAGIC:
+        kind = "a zip (.npz)" if magic[:4] == ZIP_MAGIC else "empty" if not magic else "not .npy"
+        raise ValueError(f"{kind}, not an .npy array")
+    f.seek(start)
+    major, _ = np.lib.format.read_magic(f)
+    if major == 1:
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    elif major in (2, 3):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        raise ValueError(f"npy version {major} unknown")
+    if dtype.hasobject:
+        raise ValueError("holds Python objects in dtype (Object arrays cannot be loaded)")
+    if fortran:
+        raise ValueError("Fortran-ordered array")
+    if not all(isinstance(x, int) and x >= 0 for x in shape):
+        raise ValueError(f"bad shape {shape}")
+    return tuple(shape), dtype, f.tell() - start
+
+
+class NpzReader:
+    """The members of an .npz (a zip of .npy files), each read only after its header's
+    shape and dtype were checked, and bounded by what the header declares."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        with open(path, "rb") as f:
+            head = f.read(4)
+        if head != ZIP_MAGIC:
+            raise ValueError("not a zip archive")
+        self.zip = zipfile.ZipFile(path)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.zip.close()
+
+    def read(self, key: str, spec: TensorSpec, max_dim: int) -> np.ndarray:
+        """Member `key` as spec says it is: its dtype, its int dims, a symbol in 1..max_dim.
+        KeyError when missing; ValueError (and zip errors) when not as declared."""
+        info = self.zip.getinfo(f"{key}.npy")
+        with self.zip.open(info) as f:
+            shape, dtype, offset = read_npy_header(f)
+            ok = dtype.name == spec.dtype and len(shape) == len(spec.shape) and all(
+                (1 <= n <= max_dim) if isinstance(m, str) else n == m
+                for n, m in zip(shape, spec.shape))
+            if not ok:
+                raise ValueError(f"{key} is {dtype.name} {list(shape)}, the I/O table says "
+                                 f"{spec.dtype} {list(spec.shape)}")
+            nbytes = math.prod(shape) * dtype.itemsize
+            if nbytes > GOLDEN_MAX_BYTES or info.file_size != offset + nbytes:
+                raise ValueError(f"{key}: {info.file_size} bytes stored, the header needs "
+                                 f"{offset + nbytes}")
+            data = f.read(nbytes)
+            if len(data) != nbytes or f.read(1):     # reading to the end checks the CRC
+                raise ValueError(f"{key}: truncated")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+NPZ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error,
+              NotImplementedError)   # NotImplementedError: an unknown zip compression
 
 
 # --- ONNX external data --------------------------------------------------------------
@@ -390,8 +568,42 @@ def _fields(buf, start: int, end: int):
         yield field, wire, value
 
 
+class _Accuracy:
+    """The manifest's accuracy summary, read field by field: BundleError naming the field
+    when one `inspect` shows is missing or not a number."""
+
+    def __init__(self, acc: dict, where: Path):
+        self.acc, self.where = acc, where
+
+    def _get(self, dotted: str):
+        x = self.acc
+        for key in dotted.split("."):
+            if not isinstance(x, dict) or key not in x:
+                raise BundleError(f"{self.where}: accuracy.{dotted} is missing")
+            x = x[key]
+        return x
+
+    def has(self, *keys: str) -> bool:
+        x = self.acc
+        for key in keys:
+            if not isinstance(x, dict) or not x.get(key):
+                return False
+            x = x[key]
+        return True
+
+    def num(self, dotted: str) -> float:
+        x = self._get(dotted)
+        if x in ("inf", "-inf", "nan"):     # how the writer stores a non-finite figure
+            return float(x)
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise BundleError(f"{self.where}: accuracy.{dotted} must be a number, got "
+                              f"{type(x).__name__}")
+        return float(x)
+
+
 def describe_bundle(bundle: Bundle) -> str:
-    """`dsdrive-edge inspect DIR`: stages, precisions, sizes and the accuracy summary."""
+    """`dsdrive-edge inspect DIR`: stages, precisions, sizes and the accuracy summary.
+    BundleError when an accuracy field it shows has the wrong type."""
     m = bundle.manifest
     lines = [f"bundle {bundle.root}: preset {bundle.config.name}, manifest v{m.get('version')}, "
              f"created {m.get('created', '?')}",
@@ -406,16 +618,16 @@ def describe_bundle(bundle: Bundle) -> str:
         lines.append(f"weights {part}: {src}")
     for k, v in (m.get("versions") or {}).items():
         lines.append(f"built with {k} {v}")
-    acc = m.get("accuracy") or {}
-    wp, ppl, rs = acc.get("waypoint_error_m", {}).get("all"), acc.get("perplexity"), \
-        acc.get("reasoning")
-    if wp:
-        lines.append(f"accuracy vs fp32 PyTorch: waypoint error mean {wp['mean']:.4f} m, "
-                     f"p99 {wp['p99']:.4f} m, max {wp['max']:.4f} m")
-    if ppl:
-        lines.append(f"perplexity ({ppl.get('text_tokens')} tokens): {ppl['fp32']:.3f} -> "
-                     f"{ppl['candidate']:.3f} (x{ppl['ratio']:.4f})")
-    if rs:
-        lines.append(f"reasoning tokens agreeing ({rs.get('answers')} x {rs.get('tokens')}): "
-                     f"{rs.get('agreement', 0):.3f}")
+    acc = _Accuracy(m.get("accuracy") or {}, bundle.root / MANIFEST)
+    if acc.has("waypoint_error_m", "all"):
+        wp = "waypoint_error_m.all."
+        lines.append(f"accuracy vs fp32 PyTorch: waypoint error mean {acc.num(wp + 'mean'):.4f} m, "
+                     f"p99 {acc.num(wp + 'p99'):.4f} m, max {acc.num(wp + 'max'):.4f} m")
+    if acc.has("perplexity"):
+        lines.append(f"perplexity ({acc.num('perplexity.text_tokens'):.0f} tokens): "
+                     f"{acc.num('perplexity.fp32'):.3f} -> {acc.num('perplexity.candidate'):.3f} "
+                     f"(x{acc.num('perplexity.ratio'):.4f})")
+    if acc.has("reasoning"):
+        lines.append(f"reasoning tokens agreeing ({acc.num('reasoning.answers'):.0f} x "
+                     f"{acc.num('reasoning.tokens'):.0f}): {acc.num('reasoning.agreement'):.3f}")
     return "\n".join(lines)

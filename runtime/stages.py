@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import zipfile
 from dataclasses import dataclass
 from typing import Callable
 
@@ -23,7 +22,8 @@ import numpy as np
 from edge.heads import p_end_from_logits  # noqa: F401  (re-exported)
 from edge.config import N_WAYPOINTS, TOKENS_PER_FRAME, ModelConfig
 from quantize.spec import MAX_BACKBONE_T, STAGES, max_reason_t, stage_specs
-from runtime.bundle import Bundle, BundleError, check_session_io
+from runtime.bundle import (NPZ_ERRORS, Bundle, BundleError, NpzReader, _first_line,
+                            check_session_io)
 
 METHODS = ("encode", "backbone", "plan", "reason_step")      # interface, in tick order
 METHOD_STAGE = dict(zip(METHODS, STAGES))                    # method -> bundle stage
@@ -168,23 +168,42 @@ class OrtStages:
         return out[first][0], out["new_key"], out["new_value"]
 
 
+GOLDEN_TOLERANCE_SCALE = 0.5    # atol at most this x the golden output's scale (max(1, |out|))
+
+
 def golden_check(bundle: Bundle, stages: OrtStages) -> dict[str, float]:
-    """Run each stage on golden.npz inputs; max |err| per stage. BundleError past tolerance."""
+    """Run each stage on golden.npz inputs; max |err| per stage. BundleError past tolerance.
+
+    Each golden array is read only after its .npy header matched the stage's I/O table
+    (runtime.bundle.NpzReader), so a header claiming 10^11 floats allocates nothing. A
+    tolerance above GOLDEN_TOLERANCE_SCALE x the output's scale would accept outputs of the
+    wrong sign (a flipped weight moves them by twice the scale): refused.
+    """
     errors = {}
     try:
-        golden = np.load(bundle.golden_path, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise BundleError(f"{bundle.golden_path}: not a readable .npz ({e})") from None
+        golden = NpzReader(bundle.golden_path)
+    except NPZ_ERRORS as e:
+        raise BundleError(f"{bundle.golden_path}: not a readable .npz ({_first_line(e)})") from None
+    dynamic = {n: max((hi for _, hi in s.dynamic.values()), default=1)
+               for n, s in stage_specs(bundle.config).items()}
     with golden:
         for name, entry in bundle.stages.items():
             try:
-                feeds = {t.name: golden[f"{name}.in.{t.name}"] for t in entry.inputs}
-                want = [golden[f"{name}.out.{t.name}"] for t in entry.outputs]
+                feeds = {t.name: golden.read(f"{name}.in.{t.name}", t, dynamic[name])
+                         for t in entry.inputs}
+                want = [golden.read(f"{name}.out.{t.name}", t, dynamic[name])
+                        for t in entry.outputs]
             except KeyError as e:
                 raise BundleError(f"{bundle.golden_path}: no {e.args[0]}") from None
-            except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:   # pickled, cut, bad CRC
+            except NPZ_ERRORS as e:     # pickled, cut, bad CRC, a header not the table's
                 raise BundleError(f"{bundle.golden_path}: stage {name} arrays unreadable "
-                                  f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+                                  f"({_first_line(e)})") from None
+            tol = bundle.tolerance[name]
+            scale = max([1.0] + [float(np.max(np.abs(w))) for w in want if w.size])
+            if not tol <= GOLDEN_TOLERANCE_SCALE * scale:
+                raise BundleError(f"golden check: stage {name} tolerance {tol:.3g} is over "
+                                  f"{GOLDEN_TOLERANCE_SCALE:g} x its output scale {scale:.3g} "
+                                  f"(it would accept outputs of the wrong sign)")
             try:
                 got = stages.sessions[name].run([t.name for t in entry.outputs], feeds)
             except Exception as e:
@@ -197,7 +216,6 @@ def golden_check(bundle: Bundle, stages: OrtStages) -> dict[str, float]:
                 err = float(np.max(np.abs(g.astype(np.float64) - w))) if g.size else 0.0
                 if not np.isfinite(err) or err > worst:
                     worst, where = (math.inf if not np.isfinite(err) else err), t.name
-            tol = bundle.tolerance[name]
             if worst > tol:
                 raise BundleError(f"golden check failed: stage {name} ({where}) max |err| "
                                   f"{worst:.3g} > tolerance {tol:.3g}")
