@@ -1,12 +1,16 @@
 """`dsdrive-edge profile`: drive the run loop on a bundle and verify it against a profile.
 
 Exit codes: 0 every target holds, 1 a target is missed, 2 a usage, profile or bundle
-error (one line). No torch; counting the graphs needs the `onnx` package.
+error, or an output path refused up front or whose write failed at the end (one line).
+No torch; counting the graphs needs the `onnx` package.
 """
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 DESCRIPTION = ("Measure time and peak memory per stage on this host with the same loop as "
@@ -35,12 +39,24 @@ def add_profile_parser(subparsers):
 
 
 class TraceObserver:
-    """Each tick's spans onto the planning and reasoning threads of a Chrome trace."""
+    """Each tick's spans onto the planning and reasoning threads of a Chrome trace.
+
+    A write that fails (a full disk) is kept in `error` and ends the trace, not the run:
+    the measurement goes on and `profile` reports the failure at the end (exit 2)."""
 
     def __init__(self, writer):
         self.w = writer
+        self.error: OSError | None = None
 
     def __call__(self, rec) -> None:
+        if self.error is not None:
+            return
+        try:
+            self._write(rec)
+        except OSError as e:
+            self.error = e
+
+    def _write(self, rec) -> None:
         self.w.complete(f"tick {rec.tick}", "tick", rec.t_start, rec.latency_ms / 1e3
                         - rec.late_ms / 1e3, "planning",
                         {"action": rec.action, "missed": rec.missed, "fault": rec.fault})
@@ -53,9 +69,64 @@ class TraceObserver:
         self.w.counter("resident memory", rec.t_start, {"MB": rec.rss_mb})
 
 
+MAX_TICKS = 1_000_000          # measured ticks (the collector keeps one record per tick)
+
+
 def _err(msg: str) -> int:
     print(f"dsdrive-edge profile: {msg}", file=sys.stderr)
     return 2
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written (one line naming the option)."""
+
+
+def output_paths(args) -> dict[str, list[Path]]:
+    """option -> the files it writes: --report FILE, --trace FILE, --plots PREFIX (two)."""
+    out = {}
+    if args.report:
+        out["--report"] = [Path(args.report)]
+    if args.trace:
+        out["--trace"] = [Path(args.trace)]
+    if args.plots:
+        out["--plots"] = [Path(args.plots + ".hist.png"), Path(args.plots + ".timeline.png")]
+    return out
+
+
+def check_output(option: str, path: Path, bundle_dir: Path | None) -> None:
+    """Refuse, before anything is measured, a path that cannot take the file: a directory,
+    something not a regular file (a device such as /dev/full, a FIFO), a place inside the
+    bundle, or a folder that cannot be created or written (probed). Missing parent folders
+    are allowed for every option alike; `make_parents` creates them."""
+    where = f"{option} {path}"
+    if path.is_dir():
+        raise OutputError(f"{where}: is a directory")
+    if path.exists() and not path.is_file():
+        raise OutputError(f"{where}: not a regular file (devices and pipes are refused)")
+    if bundle_dir is not None and bundle_dir.is_dir() \
+            and path.resolve().is_relative_to(bundle_dir.resolve()):
+        raise OutputError(f"{where}: inside the bundle {bundle_dir}")
+    base = path.parent
+    while not os.path.lexists(base) and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise OutputError(f"{where}: {base} is not a directory")
+    try:                                # a real probe: os.access says yes to root
+        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
+        if path.exists():
+            open(path, "ab").close()    # writable, content untouched
+    except OSError as e:
+        raise OutputError(f"{where}: cannot write there ({e.strerror or e})") from None
+
+
+def make_parents(paths: dict[str, list[Path]]) -> None:
+    for option, files in paths.items():
+        for path in files:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise OutputError(f"{option} {path}: cannot create its folder "
+                                  f"({e.strerror or e})") from None
 
 
 def profile_main(args) -> int:
@@ -63,8 +134,24 @@ def profile_main(args) -> int:
     from runtime.profiler import Collector, count_stages
     from runtime.run_cli import SetupError, host_note, prepare
 
-    if args.ticks < 1 or args.warmup_ticks < 0:
-        return _err("--ticks must be >= 1 and --warmup-ticks >= 0")
+    if not 1 <= args.ticks <= MAX_TICKS or not 0 <= args.warmup_ticks <= MAX_TICKS:
+        return _err(f"--ticks must be in 1..{MAX_TICKS} and --warmup-ticks in 0..{MAX_TICKS}, "
+                    f"got {args.ticks} and {args.warmup_ticks}")
+    from edge.paths import default_bundle_dir
+    outputs = output_paths(args)
+    try:                                # every output, before the bundle or any tick
+        every = [p.resolve() for files in outputs.values() for p in files]
+        if len(set(every)) != len(every):
+            raise OutputError("--report, --trace and --plots must name different files")
+        for option, files in outputs.items():
+            for path in files:
+                check_output(option, path, Path(args.bundle) if args.bundle
+                             else default_bundle_dir())
+        if "--plots" in outputs and importlib.util.find_spec("matplotlib") is None:
+            raise OutputError("--plots needs matplotlib (pip install matplotlib)")
+        make_parents(outputs)
+    except OutputError as e:
+        return _err(str(e))
     try:
         p = prepare(args.profile, args.bundle, args.source)
     except SetupError as e:
@@ -92,14 +179,14 @@ def _profile_loop(args, p, loop, collector, costs, log) -> int:
     from runtime.profiler import build_report, markdown, write_plots
     from runtime.trace import TraceWriter
 
-    trace = None
+    trace = observer = None
     try:
         if args.trace:
-            Path(args.trace).parent.mkdir(parents=True, exist_ok=True)
             trace = TraceWriter(args.trace)
-            loop.add_observer(TraceObserver(trace))
+            observer = TraceObserver(trace)
+            loop.add_observer(observer)
     except OSError as e:
-        return _err(f"--trace {args.trace}: {e}")
+        return _err(f"--trace {args.trace}: {e.strerror or e}")
     log(f"warming up {p.bundle_dir} ...")
     try:
         start = loop.start(p.bundle.weight_bytes, check_memory=False)
@@ -108,19 +195,32 @@ def _profile_loop(args, p, loop, collector, costs, log) -> int:
     total = args.warmup_ticks + args.ticks
     log(f"profiling {total} ticks at {p.profile.loop.tick_hz:g} Hz "
         f"({args.warmup_ticks} warm-up ticks left out) ...")
+    failed = []                         # output failures: reported after the table, rc 2
     try:
         loop.run(ticks=total)
     except KeyboardInterrupt:
         log("interrupted: reporting the ticks measured so far")
     finally:
         if trace is not None:
-            trace.close()
+            try:
+                trace.close()
+            except OSError as e:
+                observer.error = observer.error or e
+    if observer is not None and observer.error is not None:
+        failed.append(f"--trace {args.trace}: write failed ({observer.error.strerror or observer.error})")
     report = build_report(p.profile, p.bundle, collector, loop.summary, costs, start)
     print(markdown(report))
     if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(report, indent=2, default=float))
+        try:
+            Path(args.report).write_text(json.dumps(report, indent=2, default=float))
+        except OSError as e:
+            failed.append(f"--report {args.report}: write failed ({e.strerror or e})")
     if args.plots:
-        for path in write_plots(report, collector, args.plots):
-            log(f"wrote {path}")
+        try:
+            for path in write_plots(report, collector, args.plots):
+                log(f"wrote {path}")
+        except OSError as e:
+            failed.append(f"--plots {args.plots}: write failed ({e.strerror or e})")
+    if failed:
+        return _err("; ".join(failed))
     return 0 if report["passed"] else 1

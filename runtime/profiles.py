@@ -8,7 +8,9 @@ at the edge of the program, into frozen dataclasses.
 Validation is strict and every failure is one `ProfileError` line that names the file
 and the `table.key`: malformed TOML (with the parser's line and column), a missing or
 unknown table or key, a wrong type (ints are accepted for floats, bools never for
-numbers), an out-of-range value, and these cross-field rules:
+numbers), a non-finite or out-of-range value (every number has a lower and an upper
+bound, e.g. tick_hz in [0.01, 1000]: 1e-300 Hz made the period overflow), and these
+cross-field rules:
 
 - `loop.planning_deadline_ms_p99` must not exceed the tick period (1000 / tick_hz). A
   plan that arrives after the next tick has started is already stale, and a single
@@ -137,16 +139,27 @@ def _plain(x):
 
 # ---- schema: table -> key -> (kind, range check) --------------------------------------
 
-def _positive(v):
-    return None if v > 0 else "must be > 0"
+def _positive(v, hi: float = 1e9):
+    return "must be > 0" if not v > 0 else None if v <= hi else f"must be at most {hi:g}"
 
 
-def _non_negative(v):
-    return None if v >= 0 else "must be >= 0"
+def _non_negative(v, hi: float = 1e9):
+    return "must be >= 0" if not v >= 0 else None if v <= hi else f"must be at most {hi:g}"
 
 
-def _at_least_one(v):
-    return None if v >= 1 else "must be >= 1"
+def _at_least_one(v, hi: int = 4096):
+    return "must be >= 1" if not v >= 1 else None if v <= hi else f"must be at most {hi}"
+
+
+def _upto(check, hi):
+    """check with an upper bound: every number a profile gives is also bounded above, so
+    no product or quotient the runtime forms from it overflows or rounds to nothing."""
+    return lambda v: check(v, hi)
+
+
+def _tick_hz(v):
+    # 1000 Hz: a 1 ms period; 0.01 Hz: a 100 s period (1e-300 Hz made the period inf)
+    return "must be > 0" if not v > 0 else None if 0.01 <= v <= 1000 else "must be in [0.01, 1000] Hz"
 
 
 def _fraction(v):
@@ -158,7 +171,7 @@ def _margin(v):
 
 
 def _non_empty(v):
-    return None if v.strip() else "must not be empty"
+    return None if v.strip() and len(v) <= 200 else "must be 1 to 200 characters"
 
 
 def _int4_compute(v):
@@ -189,12 +202,12 @@ Check = Callable[[Any], "str | None"]
 _SCHEMA: dict[str, dict[str, tuple[str, Check | None]]] = {
     "device": {
         "name": ("str", _non_empty),
-        "memory_gb": ("float", _positive),
-        "bandwidth_gbs": ("float", _positive),
-        "int8_tops": ("float", _positive),
-        "dla_int8_tops": ("float", _non_negative),
-        "fp16_tflops": ("float", _positive),
-        "fp32_tflops": ("float", _positive),
+        "memory_gb": ("float", _upto(_positive, 1e5)),           # GB
+        "bandwidth_gbs": ("float", _upto(_positive, 1e5)),       # GB/s
+        "int8_tops": ("float", _upto(_positive, 1e6)),
+        "dla_int8_tops": ("float", _upto(_non_negative, 1e6)),
+        "fp16_tflops": ("float", _upto(_positive, 1e6)),
+        "fp32_tflops": ("float", _upto(_positive, 1e6)),
         "cpu_cores": ("int", _at_least_one),
         "cpu_name": ("str", _non_empty),
         "arch": ("str", _arch),
@@ -206,18 +219,18 @@ _SCHEMA: dict[str, dict[str, tuple[str, Check | None]]] = {
         "inter_op_threads": ("int", _at_least_one),
     },
     "loop": {
-        "tick_hz": ("float", _positive),
-        "planning_deadline_ms_p99": ("float", _positive),
-        "memory_budget_mb": ("float", _positive),
-        "reasoning_every_ticks": ("int", _at_least_one),
-        "reasoning_answer_s": ("float", _positive),
+        "tick_hz": ("float", _tick_hz),
+        "planning_deadline_ms_p99": ("float", _upto(_positive, 1e5)),   # ms
+        "memory_budget_mb": ("float", _upto(_positive, 1e8)),           # MB
+        "reasoning_every_ticks": ("int", _upto(_at_least_one, 1_000_000)),
+        "reasoning_answer_s": ("float", _upto(_positive, 3600)),         # s
         "safety_margin": ("float", _margin),
     },
     "projection": {
         "compute_efficiency": ("efficiency_table", _efficiencies),
         "bandwidth_efficiency": ("float", _fraction),
         "int4_compute": ("str", _int4_compute),
-        "node_overhead_us": ("float", _non_negative),
+        "node_overhead_us": ("float", _upto(_non_negative, 1e6)),       # us
     },
 }
 _OPTIONAL = {("runtime", "provider_options")}
@@ -281,6 +294,9 @@ def _provider_options(raw, providers, where: str) -> Mapping[str, Mapping[str, A
             if not isinstance(x, (str, int, float, bool)):
                 raise ProfileError(f"{where}: runtime.provider_options.{ep}.{k} must be a "
                                    f"string, number or bool, got {_type_name(x)}")
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ProfileError(f"{where}: runtime.provider_options.{ep}.{k} must be "
+                                   f"finite, got {x}")
         out[ep] = MappingProxyType(dict(opts))
     return MappingProxyType(out)
 

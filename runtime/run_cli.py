@@ -103,6 +103,21 @@ class JsonLog:
         self.f.close()
 
 
+MAX_TICKS = 10**9               # ~3 years at 10 Hz
+MAX_SECONDS = 1e8               # ~3 years
+
+
+def check_stop(ticks: int | None, seconds: float | None) -> str | None:
+    """The problem with --ticks / --seconds, or None. NaN compares false with everything,
+    so each bound is written as `lo <= x <= hi` (a NaN fails it): `--seconds nan` ran
+    for ever."""
+    if ticks is not None and not 1 <= ticks <= MAX_TICKS:
+        return f"--ticks must be in 1..{MAX_TICKS}, got {ticks}"
+    if seconds is not None and not 0 < seconds <= MAX_SECONDS:
+        return f"--seconds must be a finite number in (0, {MAX_SECONDS:g}], got {seconds}"
+    return None
+
+
 def _err(msg: str) -> int:
     print(f"dsdrive-edge run: {msg}", file=sys.stderr)
     return 2
@@ -178,8 +193,9 @@ def run_main(args) -> int:
 
     out = sys.stdout
     say = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=out, flush=True))
-    if args.ticks is not None and args.ticks < 1 or args.seconds is not None and args.seconds <= 0:
-        return _err("--ticks and --seconds must be positive")
+    problem = check_stop(args.ticks, args.seconds)
+    if problem:
+        return _err(problem)
     try:
         p = prepare(args.profile, args.bundle, args.source)
     except SetupError as e:

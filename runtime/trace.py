@@ -120,9 +120,15 @@ class TraceWriter:
             return
         other = json.dumps({"written_events": self.written, "dropped_events": self.dropped,
                             "max_events": self.max_events}, separators=(",", ":"))
-        self._f.write(f'\n],"displayTimeUnit":"ms","otherData":{other}}}\n')
-        self._f.close()
-        self._f = None
+        f, self._f = self._f, None
+        try:                            # a full disk raises here (OSError), once
+            f.write(f'\n],"displayTimeUnit":"ms","otherData":{other}}}\n')
+            f.flush()
+        finally:
+            try:
+                f.close()
+            except OSError:             # the same failure the flush above raised
+                pass
 
     @property
     def closed(self) -> bool:
