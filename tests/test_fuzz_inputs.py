@@ -8,6 +8,7 @@ the real CLI in a subprocess. A failure names its seed: rerun it with FUZZ_SEED=
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -82,11 +83,11 @@ def mutate_json(rng: random.Random, doc: dict) -> str:
         parent, key = _parent(doc, path), path[-1]
         op = rng.random()
         if op < 0.6:
-            parent[key] = rng.choice(VALUES)
+            parent[key] = copy.deepcopy(rng.choice(VALUES))     # never share a value
         elif op < 0.75 and isinstance(parent, dict):
             del parent[key]
         elif op < 0.85 and isinstance(parent, dict):
-            parent[f"unknown_{rng.randrange(100)}"] = rng.choice(VALUES)
+            parent[f"unknown_{rng.randrange(100)}"] = copy.deepcopy(rng.choice(VALUES))
         elif isinstance(parent[key], (int, float)) and not isinstance(parent[key], bool):
             parent[key] = rng.choice([0, -parent[key], parent[key] * 1000, parent[key] + 1])
         else:
@@ -178,7 +179,6 @@ PROFILE_VALUES = [True, 0, -1, 1, 3, 4097, 2**63 - 1, -0.0, 1e-300, 1e-3, 0.5, 0
 
 
 def mutate_profile(rng: random.Random, doc: dict) -> str:
-    import copy
     doc = copy.deepcopy(doc)
     if rng.random() < 0.15:
         text = to_toml(doc)
@@ -187,7 +187,7 @@ def mutate_profile(rng: random.Random, doc: dict) -> str:
     for _ in range(rng.randint(1, 2)):
         table = rng.choice(["device", "runtime", "loop", "projection", "version"])
         if table == "version":
-            doc["version"] = rng.choice(PROFILE_VALUES)
+            doc["version"] = copy.deepcopy(rng.choice(PROFILE_VALUES))
             continue
         body = doc[table]
         if not isinstance(body, dict):
@@ -195,13 +195,13 @@ def mutate_profile(rng: random.Random, doc: dict) -> str:
         key = rng.choice(list(body) + ["provider_options", "unknown"])
         op = rng.random()
         if op < 0.7:
-            body[key] = rng.choice(PROFILE_VALUES)
+            body[key] = copy.deepcopy(rng.choice(PROFILE_VALUES))
         elif op < 0.85:
             body.pop(key, None)
         elif isinstance(body.get(key), (int, float)) and not isinstance(body.get(key), bool):
             body[key] = rng.choice([body[key] * 1e6, body[key] / 1e6, -body[key], 0])
         else:
-            doc[table] = rng.choice(PROFILE_VALUES)
+            doc[table] = copy.deepcopy(rng.choice(PROFILE_VALUES))
     return to_toml(doc)
 
 
