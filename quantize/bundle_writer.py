@@ -127,6 +127,12 @@ def _jsonable(obj):
     return obj
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _nearest_existing(path: Path) -> Path:
     while not os.path.lexists(path) and path != path.parent:
         path = path.parent
@@ -238,6 +244,7 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
     # Beside its final place (same file system, so the swap is a rename), under a name
     # no one else uses: nothing that was there is touched.
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    tmp.chmod(0o777 & ~_umask())        # mkdtemp makes it 0700; a bundle is as mkdir makes it
     try:
         manifest_stages = {}
         for name in STAGES:

@@ -84,6 +84,7 @@ def test_writer_replaces_its_own_bundle_by_rename(writer_env, tmp_path):
     make_bundle(out)
     assert is_our_bundle(out)
     assert os.stat(out).st_ino != inode               # a new directory, swapped in
+    assert out.stat().st_mode & 0o755 == 0o755         # readable by others, as mkdir makes it
     _no_leftovers(tmp_path)
 
 
