@@ -37,6 +37,7 @@ TOKENIZER_CONFIG = "tokenizer_config.json"   # beside tokenizer.json (edge.token
 REQUIRED_KEYS = ("format", "version", "preset", "model", "stages", "embeddings", "tokenizer",
                  "golden", "files")
 # onnxruntime NodeArg.type -> numpy dtype name
+STAGE_PRECISIONS = ("fp32", "int8", "int4")   # what quantize writes (quantize.precision)
 MANIFEST_MAX_BYTES = 16 << 20         # a real manifest is a few KB
 MANIFEST_MAX_DEPTH = 32               # nesting of objects and lists (ours: 6)
 TENSOR_MAX_BYTES = 4 << 30            # one I/O tensor of the table (smol's KV cache: 12 MB)
@@ -328,8 +329,9 @@ def _read_stages(root, real_root, stages: dict, files, cfg: ModelConfig) -> dict
             raise BundleError(f"{where}: needs file, inputs, outputs")
         if not isinstance(st.get("quantization", {}), dict):
             raise BundleError(f"{where}: quantization must be an object")
-        if not isinstance(st.get("precision"), str) or not st["precision"].strip():
-            raise BundleError(f"{where}: precision must be a string (fp32, int8, int4)")
+        if st.get("precision") not in STAGE_PRECISIONS:
+            raise BundleError(f"{where}: precision {st.get('precision')!r:.40} is not one of "
+                              f"{', '.join(STAGE_PRECISIONS)}")
         path = _listed(root, real_root, st["file"], files, f"stage {name}")
         inputs, outputs = _specs(st.get("inputs"), where), _specs(st.get("outputs"), where)
         _check_tensor_sizes(inputs + outputs, where)
