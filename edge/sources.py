@@ -400,7 +400,10 @@ def open_source(spec: str, tick_hz: float = 10.0) -> SyntheticSource | ReplaySou
     if kind == "synthetic" and not sep:
         return SyntheticSource(tick_hz=tick_hz)
     if kind == "synthetic" and arg.strip().lstrip("-").isdigit():
-        return SyntheticSource(seed=int(arg), tick_hz=tick_hz)
+        seed = arg.strip()
+        if not seed.isascii() or not seed.isdigit() or int(seed[:20]) >= 2**63:
+            raise ValueError(f"source {spec!r}: SEED must be an integer in 0..2^63-1")
+        return SyntheticSource(seed=int(seed), tick_hz=tick_hz)
     if kind == "replay" and arg:
         return ReplaySource(arg, tick_hz=tick_hz)
     raise ValueError(f"unknown source {spec!r}; use {SOURCE_FORMS}")

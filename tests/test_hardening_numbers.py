@@ -172,3 +172,11 @@ def test_a_full_disk_while_writing_is_one_line_exit_2(bundle, tmp_path, capsys, 
     assert last.startswith("dsdrive-edge profile: --trace") and "No space left on device" in last
     assert "--report" in last
     assert "planning" in out.lower()                     # the table was printed first
+
+
+@pytest.mark.parametrize("spec", ["synthetic:-1", "synthetic:99999999999999999999999999",
+                                  "synthetic:\u0661\u0662"])
+def test_a_synthetic_seed_out_of_range_is_one_line(spec, bundle, capsys):
+    rc = main(["run", "--profile", "cpu-2core", "--bundle", str(bundle), "--ticks", "1",
+               "--source", spec])
+    _one_line_2(rc, *capsys.readouterr(), "SEED must be an integer in 0..2^63-1")
