@@ -136,7 +136,8 @@ def quantize_main(args) -> int:
     for n, v in (("--eval-frames", args.eval_frames), ("--eval-instructions", args.eval_instructions),
                  ("--calib-frames", args.calib_frames)):
         if not 1 <= v <= MAX_FRAMES_ARG:
-            print(f"dsdrive-edge quantize: {n} must be in 1..{MAX_FRAMES_ARG}, got {v}", file=err)
+            bound = ">= 1" if v < 1 else f"at most {MAX_FRAMES_ARG}"
+            print(f"dsdrive-edge quantize: {n} must be {bound}, got {v}", file=err)
             return 2
     if args.max_waypoint_error is not None and not 0 <= args.max_waypoint_error <= 1000:
         print(f"dsdrive-edge quantize: --max-waypoint-error must be a finite number of metres "

@@ -129,3 +129,11 @@ def test_check_out_dir_refuses_a_symlink(tmp_path):
     (tmp_path / "link").symlink_to(real)
     with pytest.raises(BundleWriteError, match="symlink"):
         check_out_dir(tmp_path / "link")
+
+
+def test_cli_refuses_frame_counts_past_the_bound(tmp_path, capsys):
+    rc = main(["quantize", "--preset", "tiny", "--out", str(tmp_path / "b"),
+               "--calib-frames", "100000000"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--calib-frames must be at most 10000, got 100000000" in err
+    _one_line(err)
