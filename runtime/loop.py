@@ -22,6 +22,10 @@ With `frame_feed` the source is read on its own thread and a frame that has not 
 when planning must start is a late frame (a bad frame: held or SAFE_STOP, on time).
 `max_bad_frames` frames in a row whose timestamps go back, but forward among themselves,
 are a sensor clock that restarted: the loop adopts the new timeline with a fresh history.
+An observer that raises (a full disk under --log, a closed stdout) is a counted warning
+(`Summary.observer_faults`): the control is published first, and the loop goes on. Through
+the feed, start() waits for the first frame only `first_frame_wait_s`; `request_stop` (a
+signal handler) ends run() after the tick in progress.
 docs/hardening.md lists every fault and what the loop does with it.
 """
 from __future__ import annotations
@@ -52,6 +56,8 @@ RESET_TIMELINE = "sensor timestamps restarted"
 PLAN_COST_MARGIN = (1.2, 0.002)   # a late-frame wait keeps max(recent plan s) * 1.2 + 2 ms
 FRAME_WAIT_MIN = 0.1              # of the period: a tick that cannot meet its deadline anyway
                                   # (it started late) still waits this long for its frame
+FIRST_FRAME_WAIT_S = 2.0          # s: start() waits this long (after warm-up) for the first
+                                  # frame through the feed; then ticks start without it
 
 
 class FakeClock:
@@ -408,6 +414,7 @@ class StartReport:
     budget_mb: float
     warmup_s: float
     predicted_ms: dict                # reasoning step kind -> predicted cost, ms
+    first_frame: bool = True          # the first frame came within first_frame_wait_s
 
 
 # Planning latencies a Summary holds for its percentiles: 2^20 ticks (~29 h at 10 Hz, 8 MB
@@ -427,6 +434,9 @@ class Summary:
         self.ticks = self.planned = self.misses = self.held = self.safe_stops = 0
         self.bad_frames = self.stage_faults = self.reason_faults = self.over_budget = 0
         self.late_frames = self.warnings = 0
+        self.observer_faults = 0                # observer calls that raised (log, status line)
+        self.observer_errors: dict[str, str] = {}   # observer -> its first error (one line)
+        self.stopped_by: str | None = None      # why run() stopped early (SIGTERM, SIGINT)
         self.answers = self.aborted = self.tokens = self.skipped_slots = 0
         self.reason_s = 0.0
         self.planning_ms = RollingStats(planning_window)       # ms, slot to control
@@ -473,6 +483,8 @@ class Summary:
                 "bad_frames": self.bad_frames, "late_frames": self.late_frames,
                 "warnings": self.warnings, "stage_faults": self.stage_faults,
                 "reason_faults": self.reason_faults, "over_budget_ticks": self.over_budget,
+                "observer_faults": self.observer_faults,
+                "observer_errors": dict(self.observer_errors), "stopped_by": self.stopped_by,
                 "skipped_slots": self.skipped_slots, "planning_ms": self.planning_stats(),
                 "answers": self.answers, "answers_aborted": self.aborted,
                 "tokens": self.tokens, "tokens_per_s": self.tokens_per_s,
@@ -485,7 +497,7 @@ class Summary:
         f = lambda x: "-" if x is None else f"{x:.1f}"
         tps = self.tokens_per_s
         at = self._answer_ticks()
-        return [
+        return self._stop_lines() + [
             f"ticks {self.ticks} ({self.wall_s:.1f} s): planned {self.planned}, held {self.held}, "
             f"safe stop {self.safe_stops}; deadline misses {self.misses}",
             f"planning ms (slot to control): p50 {f(p['p50'])}  p99 {f(p['p99'])}  max {f(p['max'])}",
@@ -496,10 +508,27 @@ class Summary:
             + (f", {at['mean']:.1f} ticks per answer (max {at['max']:.0f})" if at else ""),
             f"resident memory: peak {self.peak_rss_mb:.0f} MB, growth {self.rss_growth_mb:+.1f} MB "
             f"after warm-up",
-        ]
+        ] + self._observer_lines()
+
+    def _stop_lines(self) -> list[str]:
+        return [f"stopped by {self.stopped_by} after {self.ticks} ticks"] if self.stopped_by else []
+
+    def _observer_lines(self) -> list[str]:
+        """Warnings: observers (the log, the status line) that failed; the controls went on."""
+        if not self.observer_faults:
+            return []
+        first = "; ".join(f"{k}: {v}" for k, v in self.observer_errors.items())
+        return [f"warning: {self.observer_faults} observer calls failed, controls went on "
+                f"({first})"]
 
 
 # --- the loop --------------------------------------------------------------------------
+
+def observer_name(fn: Callable) -> str:
+    """How the summary names an observer: its `observer_name`, else its function or class."""
+    return (getattr(fn, "observer_name", None) or getattr(fn, "__name__", None)
+            or type(fn).__name__)
+
 
 class Loop:
     """Tick at the profile's rate: plan first, always; reason in the slack.
@@ -522,7 +551,8 @@ class Loop:
                  max_bad_frames: int = MAX_BAD_FRAMES, seed: int = 0,
                  history: HistoryConfig | None = None, rss: Callable[[], float] = rss_mb,
                  memory_budget_mb: float | None = None, costs: CostModel | None = None,
-                 preprocess: Callable = preprocess, frame_feed: bool = False):
+                 preprocess: Callable = preprocess, frame_feed: bool = False,
+                 first_frame_wait_s: float = FIRST_FRAME_WAIT_S):
         controller = controller or Controller()
         safe_stop = safe_stop or SAFE_STOP
         self.stages, self.profile, self.cfg = stages, profile, cfg
@@ -558,9 +588,21 @@ class Loop:
         self._last_controls = None          # last planned control (held on a bad frame)
         self._stopped = True                # controller state is stale (start, safe stop)
         self._pending: str | None = "first tick"     # why the next answer should start
+        self.first_frame_wait_s = first_frame_wait_s
+        self._stop_why: str | None = None     # set by request_stop (a signal handler)
+        self._observer_note: str | None = None   # an observer's first failure, for the next tick
 
     def add_observer(self, fn: Callable[[TickRecord], None]) -> None:
         self.observers.append(fn)
+
+    def request_stop(self, why: str) -> None:
+        """End run() before its next tick (the tick in progress completes: its control is
+        published and every observer sees it). Safe to call from a signal handler."""
+        self._stop_why = why
+
+    @property
+    def stop_requested(self) -> str | None:
+        return self._stop_why
 
     def memory_need(self, weight_bytes: int = 0) -> MemoryNeed:
         """Weights (stage files) + both KV caches + the loop's buffers + token rows."""
@@ -579,13 +621,15 @@ class Loop:
         need = self.memory_need(weight_bytes)
         before = self.memory.sample()
         t0 = self.clock()
-        self._prime()
+        if self._feed is not None:
+            self._feed.prefetch()                  # the first read overlaps the warm-up
         for _ in range(2):
             t_plan = self.clock()
             self.planner.warm_up()
             self._plan_s[0] = self.clock() - t_plan      # seeds the late-frame wait
             self.reasoner.warm_up(lambda k, s: None, self.clock)
         self.reasoner.warm_up(self.costs.observe, self.clock)
+        first_frame = self._prime()
         warm_s = self.clock() - t0
         after = self.memory.start()
         if check_memory:
@@ -595,21 +639,32 @@ class Loop:
         self._t0 = self._slot = self.clock()
         self.summary.baseline_rss_mb = after
         return StartReport(need, before, after, self.budget_mb, warm_s,
-                           {k: self.costs.predict(k) * 1e3 for k in ("prefill", "decode")})
+                           {k: self.costs.predict(k) * 1e3 for k in ("prefill", "decode")},
+                           first_frame)
 
-    def _prime(self) -> None:
+    def _prime(self) -> bool:
         """Fetch the first frame now (a source's start-up cost is not a tick's) and warm
-        preprocessing on it with a throwaway generator (the planner's stays untouched)."""
+        preprocessing on it with a throwaway generator (the planner's stays untouched).
+        Through the feed it waits at most first_frame_wait_s: a source that hangs on its
+        first frame must not hold back the ticks (they SAFE_STOP as late frames until it
+        delivers). False when no frame came in that time."""
         try:
-            self._primed = (self._next_frame(None), None)
+            if self._feed is not None:
+                self._primed = (self._feed.get(self.first_frame_wait_s), None)
+            else:
+                self._primed = (self._next_frame(None), None)
+        except FrameLate:                          # still in flight: a later tick takes it
+            self._primed = None
+            return False
         except Exception as e:                     # StopIteration included: seen at tick 0
             self._primed = (None, e)
-            return
+            return True
         try:
             validate(self._primed[0])
             self.planner.preprocess(self._primed[0], np.random.default_rng(0))
         except Exception:
             pass                                   # a bad first frame is tick 0's fault
+        return True
 
     # --- one tick -----------------------------------------------------------------------
 
@@ -823,8 +878,27 @@ class Loop:
         self.summary.peak_rss_mb = self.memory.peak_mb
         self.summary.rss_growth_mb = self.memory.growth_mb
         self.summary.wall_s = now - self._t0
+        if self._observer_note:                    # seen by this tick's observers (the log)
+            rec.warning = f"{rec.warning}; {self._observer_note}" if rec.warning \
+                else self._observer_note
+            self.summary.warnings += 1
+            self._observer_note = None
         for fn in self.observers:
+            self._notify(fn, rec)
+
+    def _notify(self, fn: Callable, rec: TickRecord) -> None:
+        """Call one observer. Its failure (a full disk under --log, a closed stdout) is
+        counted and its first error kept for the summary and the next tick's warning; it
+        never ends the tick or the loop: the control is already published."""
+        try:
             fn(rec)
+        except Exception as e:
+            name = observer_name(fn)
+            self.summary.observer_faults += 1
+            if name not in self.summary.observer_errors:
+                msg = f"{type(e).__name__}: {e}".splitlines()[0]
+                self.summary.observer_errors[name] = msg
+                self._observer_note = f"observer {name} failed at tick {rec.tick}: {msg}"
 
     def close(self) -> None:
         """Let the frame reader go (with frame_feed); the loop takes no more frames."""
@@ -840,6 +914,9 @@ class Loop:
             self.start()
         n = 0
         while ticks is None or n < ticks:
+            if self._stop_why is not None:
+                self.summary.stopped_by = self._stop_why
+                break
             if seconds is not None and self.clock() - self._t0 >= seconds:
                 break
             if self.tick() is None:

@@ -1,12 +1,19 @@
 """`dsdrive-edge run`: the real-time loop on a bundle, with a live status line. No torch.
 
-Exit codes: 0 ok (also after Ctrl-C, with the summary), 2 a usage, profile, bundle,
-source or memory-budget error (one line, no traceback), 1 a failure while running.
+Exit codes: 0 ok (also after SIGINT / Ctrl-C or SIGTERM: the tick in progress completes,
+then the summary), 2 a usage, profile, bundle, source or memory-budget error (one line, no
+traceback), 1 a failure while running.
+
+Outputs never stop the controls: a --log write that fails (a full disk) or a stdout that
+closes (`| head`) or fills is a counted warning in the summary, and the loop goes on.
+SIGPIPE stays ignored (Python's default), so a closed pipe is an EPIPE error, not a death.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,9 +40,63 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+class Out:
+    """stdout that a closed pipe or a full disk cannot turn into a crash. The first failed
+    write is kept (`lost`) and raised once (the loop counts it when the status line is the
+    writer); stdout is then pointed at /dev/null, so later writes and the interpreter's
+    final flush are quiet. `say` (the header lines, the summary) goes to stderr instead."""
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.lost: str | None = None
+
+    def isatty(self) -> bool:
+        try:
+            return self.stream.isatty()
+        except (AttributeError, ValueError, OSError):
+            return False
+
+    def write(self, text: str) -> None:
+        if self.lost is not None:
+            return
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except OSError as e:
+            self._lose(e)
+            raise
+
+    def flush(self) -> None:            # every write is flushed already
+        pass
+
+    def say(self, text: str) -> None:
+        """A line that must be seen: on stdout, or on stderr once stdout is lost."""
+        try:
+            self.write(text + "\n")
+        except OSError:
+            pass
+        if self.lost is not None:
+            try:
+                print(text, file=sys.stderr, flush=True)
+            except OSError:
+                pass
+
+    def _lose(self, e: OSError) -> None:
+        self.lost = f"{type(e).__name__}: {e}"
+        try:                            # the buffered rest would fail again at exit
+            fd = self.stream.fileno()
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, fd)
+            os.close(null)
+        except (AttributeError, ValueError, OSError):
+            pass
+
+
 class StatusLine:
     """The live view: one line rewritten in place on a TTY, a plain line a second otherwise;
     reasoning answers and new faults printed as they happen."""
+
+    observer_name = "status line"
 
     def __init__(self, out, tick_hz: float, max_tokens: int, quiet: bool = False):
         self.out, self.quiet, self.max_tokens = out, quiet, max_tokens
@@ -93,14 +154,109 @@ class StatusLine:
 
 
 class JsonLog:
+    """`--log FILE`: one JSON line per tick, written whole with no buffer in between, so a
+    signal or a kill leaves every tick logged so far, each line complete. A write that
+    fails (a full disk) raises, for the loop to count; whatever part of the line reached
+    the file is cut off again (where the file can be truncated), so it stays whole lines."""
+
+    observer_name = "--log"
+
     def __init__(self, path: str):
-        self.f = open(path, "w", encoding="utf-8")
+        self.f = open(path, "wb", buffering=0)
+        self._good = 0                  # bytes of complete lines in the file
 
     def __call__(self, rec) -> None:
-        self.f.write(json.dumps(rec.to_dict(), default=float) + "\n")
+        line = (json.dumps(rec.to_dict(), default=float) + "\n").encode("utf-8")
+        try:
+            _write_all(self.f, line)
+        except OSError:
+            self._cut_back()
+            raise
+        self._good += len(line)
+
+    def _cut_back(self) -> None:
+        try:
+            self.f.truncate(self._good)
+            self.f.seek(self._good)
+        except OSError:                 # a pipe, a device: nothing to cut
+            pass
 
     def close(self) -> None:
-        self.f.close()
+        try:
+            self.f.close()
+        except OSError:
+            pass
+
+
+def _write_all(f, data: bytes) -> None:
+    """Write all of data to an unbuffered file (a short write is continued)."""
+    view, done = memoryview(data), 0
+    while done < len(data):
+        n = f.write(view[done:])
+        if not n:
+            raise OSError(f"write to {f.name} made no progress")
+        done += n
+
+
+def check_log_path(log: str, bundle_dir: Path) -> str | None:
+    """Why --log must not be written there, or None. Truncating a bundle file under the
+    running loop is what gave SIGBUS; so no path inside the bundle directory (symlinks
+    resolved) and no other name (a hard link) of one of its files."""
+    target = Path(log).resolve()
+    root = bundle_dir.resolve()
+    if target == root or root in target.parents:
+        return f"--log {log}: inside the bundle directory {bundle_dir}; write the log elsewhere"
+    try:
+        st = target.stat()
+    except OSError:
+        return None                     # a new file: cannot be one of the bundle's
+    for dirpath, _, names in os.walk(root):
+        for name in names:
+            try:
+                b = os.stat(os.path.join(dirpath, name))
+            except OSError:
+                continue
+            if (b.st_dev, b.st_ino) == (st.st_dev, st.st_ino):
+                return (f"--log {log}: is the bundle file {os.path.join(dirpath, name)} "
+                        f"(a link to it); write the log elsewhere")
+    return None
+
+
+class SignalStop:
+    """SIGINT and SIGTERM end the loop cleanly: the tick in progress completes (its control
+    published, its log line written), then the summary, exit 0. A second signal stops at
+    once (KeyboardInterrupt). Installed only from the main thread."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.why: str | None = None
+        self.loop = None
+        self._old: dict = {}
+
+    def install(self) -> "SignalStop":
+        try:
+            self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        except ValueError:              # not the main thread: leave the defaults
+            self._old = {}
+        return self
+
+    def attach(self, loop) -> None:
+        self.loop = loop
+        if self.why:
+            loop.request_stop(self.why)
+
+    def _handle(self, signum, frame) -> None:
+        if self.why is not None:
+            raise KeyboardInterrupt
+        self.why = signal.Signals(signum).name
+        if self.loop is not None:
+            self.loop.request_stop(self.why)
+
+    def restore(self) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old = {}
 
 
 def _err(msg: str) -> int:
@@ -173,13 +329,27 @@ def host_note(profile) -> str | None:
 
 
 def run_main(args) -> int:
-    """Load, verify, warm up, then tick until --ticks/--seconds, the source's end or Ctrl-C."""
+    """Load, verify, warm up, then tick until --ticks/--seconds, the source's end, SIGINT
+    (Ctrl-C) or SIGTERM."""
+    signals = SignalStop().install()
+    try:
+        return _run_main(args, signals)
+    finally:
+        signals.restore()
+
+
+def _run_main(args, signals: SignalStop) -> int:
+    from edge.paths import default_bundle_dir
     from runtime.loop import Loop
 
-    out = sys.stdout
-    say = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=out, flush=True))
+    out = Out(sys.stdout)
+    say = (lambda *a: None) if args.quiet else out.say
     if args.ticks is not None and args.ticks < 1 or args.seconds is not None and args.seconds <= 0:
         return _err("--ticks and --seconds must be positive")
+    if args.log:
+        why = check_log_path(args.log, Path(args.bundle) if args.bundle else default_bundle_dir())
+        if why:
+            return _err(why)
     try:
         p = prepare(args.profile, args.bundle, args.source)
     except SetupError as e:
@@ -200,16 +370,18 @@ def run_main(args) -> int:
     loop = Loop(stages, source, profile, cfg=bundle.config, tokenizer=tokenizer,
                 embeddings=bundle.embeddings, reasoning=not args.no_reasoning,
                 observers=[status], frame_feed=True)
+    signals.attach(loop)
     try:
-        return _run_loop(args, loop, profile, bundle, status, say, note)
+        return _run_loop(args, loop, profile, bundle, status, out, note)
     finally:
         loop.close()
 
 
-def _run_loop(args, loop, profile, bundle, status, say, note) -> int:
+def _run_loop(args, loop, profile, bundle, status, out: Out, note) -> int:
+    from runtime.loop import FIRST_FRAME_WAIT_S
     from runtime.memory import MemoryBudgetError
 
-    out = sys.stdout
+    say = (lambda *a: None) if args.quiet else out.say
     log = None
     need = loop.memory_need(bundle.weight_bytes)
     budget = profile.loop.memory_budget_mb
@@ -224,6 +396,9 @@ def _run_loop(args, loop, profile, bundle, status, say, note) -> int:
     say(f"warm-up {report.warmup_s:.1f} s; resident {report.rss_after_mb:.0f} MB of "
         f"{budget:.0f} MB; tick {profile.loop.tick_hz:g} Hz, planning deadline "
         f"{profile.loop.planning_deadline_ms_p99:g} ms")
+    if not report.first_frame:
+        say(f"note: no frame from the source within {FIRST_FRAME_WAIT_S:g} s; ticking with "
+            f"SAFE_STOP until frames arrive")
     try:
         if args.log:
             log = JsonLog(args.log)
@@ -233,19 +408,35 @@ def _run_loop(args, loop, profile, bundle, status, say, note) -> int:
     rc = 0
     try:
         loop.run(ticks=args.ticks, seconds=args.seconds)
-    except KeyboardInterrupt:
-        status.end()
-        print("interrupted", file=out)
+    except KeyboardInterrupt:           # a second signal, or one outside the handler
+        _end(status)
+        out.say("interrupted")
     except Exception as e:              # the loop itself handles stage and frame faults
-        status.end()
-        print(f"dsdrive-edge run: failed at tick {loop.summary.ticks}: {type(e).__name__}: {e}",
-              file=sys.stderr)
+        _end(status)
+        _stderr(f"dsdrive-edge run: failed at tick {loop.summary.ticks}: {type(e).__name__}: {e}")
         rc = 1
     finally:
-        status.end()
+        _end(status)
         if log is not None:
             log.close()
-    print("\n".join(loop.summary.lines()), file=out)
+    for line in loop.summary.lines():
+        out.say(line)
+    if out.lost:
+        out.say(f"warning: stdout failed ({out.lost}); status lines after that were dropped")
     if note:
-        print(f"(times measured on this host, not on a {profile.device.name})", file=out)
+        out.say(f"(times measured on this host, not on a {profile.device.name})")
     return rc
+
+
+def _end(status: StatusLine) -> None:
+    try:
+        status.end()
+    except OSError:
+        pass
+
+
+def _stderr(text: str) -> None:
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except OSError:
+        pass
