@@ -9,12 +9,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import Iterable, Iterator, Protocol
 
 import numpy as np
 
-from edge.sensors import FRONT_SHAPE, SIDE_SHAPE, Frame
+from edge.files import open_regular, read_bytes, read_npy
+from edge.sensors import CAMERA_SHAPES, FRONT_SHAPE, SIDE_SHAPE, Frame
 
 DEFAULT_INSTRUCTIONS: tuple[str, ...] = (
     "Go straight and follow the lane.",
@@ -252,6 +254,13 @@ LIDAR_DIR = "lidar"
 MEASUREMENTS_DIR = "measurements"
 IMAGE_EXTS = (".npy", ".png", ".jpg", ".jpeg")
 PILLOW_HINT = "pip install pillow  (or: pip install 'dsdrive-edge[replay]')"
+# The decoder is chosen by the file's extension, which the layout names, never by its
+# content: Pillow left to guess would run any of its plugins (PostScript starts Ghostscript).
+PILLOW_FORMATS = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}
+MAX_MEASUREMENTS_BYTES = 1 << 20     # a measurements JSON is ~200 bytes
+MAX_NPY_BYTES = 64 << 20             # an array file: a front camera is 3.2 MB, 250k LiDAR
+                                     # points of 8 float64 columns 16 MB
+MAX_IMAGE_PIXELS = MAX_NPY_BYTES // 3   # px: any .png/.jpg, whatever shape is asked for
 
 
 def _index_folder(folder: Path, exts: tuple[str, ...]) -> dict[int, Path]:
@@ -268,15 +277,58 @@ def _index_folder(folder: Path, exts: tuple[str, ...]) -> dict[int, Path]:
     return found
 
 
-def _load_image(path: Path) -> np.ndarray:
-    if path.suffix == ".npy":
-        return np.load(path, allow_pickle=False)
+def _read(reader, path: Path, max_bytes: int, what: str):
+    """reader(path, max_bytes) with its refusals as one-line SourceErrors naming the file."""
+    try:
+        return reader(path, max_bytes)
+    except (ValueError, OSError, EOFError) as e:
+        raise SourceError(f"{path}: not a readable {what} ({e})") from None
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    return _read(read_npy, path, MAX_NPY_BYTES, ".npy")
+
+
+def _load_image(path: Path, shape: tuple[int, int, int] | None = None) -> np.ndarray:
+    """A camera image: .npy, or .png / .jpg decoded only as that format. With shape
+    (H, W, 3), a .png / .jpg whose header gives another size is refused before decoding
+    (a 445 KB PNG can claim 12000 x 12000 px: 432 MB decoded)."""
+    ext = path.suffix.lower()
+    if ext == ".npy":
+        return _load_npy(path)
     try:
         from PIL import Image
     except ImportError:
         raise SourceError(f"reading {path.suffix} images needs Pillow: {PILLOW_HINT}") from None
-    with Image.open(path) as im:
-        return np.array(im.convert("RGB"))
+    # Our own size check below runs first, so Pillow's bomb warning is noise (its error,
+    # at twice its limit, still stands and is caught).
+    warnings.filterwarnings("ignore", category=Image.DecompressionBombWarning)
+    fmt = PILLOW_FORMATS.get(ext)
+    if fmt is None:
+        raise SourceError(f"{path}: not a camera image extension ({', '.join(IMAGE_EXTS)})")
+    max_bytes = MAX_NPY_BYTES if shape is None else math.prod(shape) + (1 << 20)
+    with _read(open_regular, path, max_bytes, f"{fmt} image") as f:
+        try:
+            with Image.open(f, formats=[fmt]) as im:
+                _check_image_size(path, im, fmt, shape)
+                return np.array(im.convert("RGB"))
+        except SourceError:
+            raise
+        except Exception as e:          # UnidentifiedImageError, a truncated stream, a bomb
+            raise SourceError(f"{path}: not a readable {fmt} image "
+                              f"({type(e).__name__}: {e})".splitlines()[0]) from None
+
+
+def _check_image_size(path: Path, im, fmt: str, shape) -> None:
+    """From the header only (nothing decoded yet): the format we asked for, and the size."""
+    if im.format != fmt:
+        raise SourceError(f"{path}: decoded as {im.format}, expected {fmt}")
+    w, h = im.size
+    if shape is not None and (h, w) != tuple(shape[:2]):
+        raise SourceError(f"{path}: image is {w} x {h} px, expected {shape[1]} x {shape[0]} "
+                          f"(W x H)")
+    if w * h > MAX_IMAGE_PIXELS:
+        raise SourceError(f"{path}: image is {w} x {h} px, over the {MAX_IMAGE_PIXELS} px limit")
 
 
 class ReplaySource:
@@ -328,7 +380,7 @@ class ReplaySource:
     def _measurements(self, n: int) -> dict:
         path = self._files["measurements"][n]
         try:
-            m = json.loads(path.read_text(encoding="utf-8"))
+            m = json.loads(read_bytes(path, MAX_MEASUREMENTS_BYTES).decode("utf-8"))
         except (OSError, ValueError) as e:
             raise SourceError(f"{path}: cannot read JSON ({e})") from None
         if not isinstance(m, dict):
@@ -342,8 +394,8 @@ class ReplaySource:
         """The k-th frame in numeric order (0-based)."""
         n = self.frame_numbers[k]
         m = self._measurements(n)
-        images = {cam: _load_image(self._files[cam][n]) for cam in CAMERA_DIRS}
-        lidar = np.load(self._files["lidar"][n], allow_pickle=False)
+        images = {cam: _load_image(self._files[cam][n], CAMERA_SHAPES[cam]) for cam in CAMERA_DIRS}
+        lidar = _load_npy(self._files["lidar"][n])
         if np.issubdtype(lidar.dtype, np.floating):
             lidar = lidar.astype(np.float32, copy=False)
         ts = m.get("timestamp")

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import mmap
 import re
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath, PureWindowsPath
@@ -25,6 +24,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import numpy as np
 
 from edge.config import ModelConfig
+from edge.files import read_npy
 from quantize.spec import STAGES, TensorSpec, stage_specs
 
 FORMAT = "dsdrive-edge-bundle"
@@ -71,7 +71,7 @@ class Bundle:
     manifest: dict
     config: ModelConfig
     stages: dict[str, StageEntry]       # STAGES order
-    embeddings: np.ndarray              # [V, D] memory-mapped, read-only
+    embeddings: np.ndarray              # [V, D], read into memory we own (no memory map)
     tokenizer_path: Path
     golden_path: Path
     tolerance: dict[str, float]         # stage -> atol of the golden check
@@ -267,9 +267,9 @@ def _read_embeddings(root, real_root, emb: dict, files, cfg: ModelConfig) -> np.
     if not isinstance(emb, dict) or "file" not in emb:
         raise BundleError(f"{root / MANIFEST}: embeddings must be {{file, dtype, shape}}")
     path = _listed(root, real_root, emb["file"], files, "embeddings")
-    try:
-        table = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError) as e:
+    try:        # into memory we own: a memory map of a file truncated under the loop is a SIGBUS
+        table = read_npy(path)
+    except (ValueError, OSError, EOFError) as e:
         raise BundleError(f"{path}: not a readable .npy ({e})") from None
     want = (cfg.backbone.vocab_size, cfg.backbone.dim)
     if table.shape != want or list(table.shape) != list(emb.get("shape", [])) \
@@ -277,6 +277,7 @@ def _read_embeddings(root, real_root, emb: dict, files, cfg: ModelConfig) -> np.
         raise BundleError(f"{path}: {table.dtype.name} {list(table.shape)}, the manifest says "
                           f"{emb.get('dtype')} {emb.get('shape')} and the model {list(want)} "
                           f"(float32 or float16)")
+    table.flags.writeable = False           # shared by the planner and the reasoner
     return table
 
 
@@ -306,16 +307,17 @@ def _external_data(root: Path, real_root: Path, onnx_path: Path, files: dict[str
 def onnx_external_locations(path: Path) -> list[str]:
     """The `location` of every tensor stored as external data in the ONNX file at path."""
     with open(path, "rb") as f:
-        if f.seek(0, 2) == 0:
-            raise ValueError("empty file")
-        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-            buf = memoryview(mm)
-            try:
-                out: list[str] = []
-                _walk(buf, 0, len(buf), "model", out)
-                return out
-            finally:
-                buf.release()
+        return onnx_external_locations_in(f.read())
+
+
+def onnx_external_locations_in(model: bytes) -> list[str]:
+    """onnx_external_locations of an ONNX model's bytes (read, never memory-mapped: a
+    file truncated while mapped is a SIGBUS)."""
+    if not model:
+        raise ValueError("empty file")
+    out: list[str] = []
+    _walk(memoryview(model), 0, len(model), "model", out)
+    return out
 
 
 # message -> {field number: message type of that (repeated) field}; only the paths that

@@ -23,7 +23,8 @@ import numpy as np
 from edge.heads import p_end_from_logits  # noqa: F401  (re-exported)
 from edge.config import N_WAYPOINTS, TOKENS_PER_FRAME, ModelConfig
 from quantize.spec import MAX_BACKBONE_T, STAGES, max_reason_t, stage_specs
-from runtime.bundle import Bundle, BundleError, check_session_io
+from edge.files import read_bytes
+from runtime.bundle import Bundle, BundleError, check_session_io, onnx_external_locations_in
 
 METHODS = ("encode", "backbone", "plan", "reason_step")      # interface, in tick order
 METHOD_STAGE = dict(zip(METHODS, STAGES))                    # method -> bundle stage
@@ -76,6 +77,22 @@ class _Bound:
             views[name] = view
         self.session.run_with_iobinding(self.io)
         return views
+
+
+def read_stage(entry) -> tuple[bytes, dict[str, bytes]]:
+    """A stage's ONNX bytes and its external data {location: bytes}, read into memory we
+    own. Given a path, onnxruntime memory-maps external data and keeps some of it mapped
+    for the session's life: a .data file truncated under the running loop was then a
+    SIGBUS that killed the process with no control published. From memory, onnxruntime
+    copies what it needs while the session is created; a bundle file changed afterwards
+    cannot touch the loop. Costs, during creation only, one more copy of the weights."""
+    try:
+        model = read_bytes(entry.path)
+        data = {loc: read_bytes(entry.path.parent / loc)
+                for loc in dict.fromkeys(onnx_external_locations_in(model))}
+    except (OSError, ValueError) as e:
+        raise BundleError(f"{entry.path}: cannot read the stage into memory ({e})") from None
+    return model, data
 
 
 class OrtStages:
@@ -132,8 +149,14 @@ class OrtStages:
         so.enable_cpu_mem_arena = True
         so.log_severity_level = 3
         try:
-            return ort.InferenceSession(str(entry.path), sess_options=so, providers=self.providers,
+            model, data = read_stage(entry)
+            if data:
+                so.add_external_initializers_from_files_in_memory(
+                    list(data), list(data.values()), [len(b) for b in data.values()])
+            return ort.InferenceSession(model, sess_options=so, providers=self.providers,
                                         provider_options=self.provider_options)
+        except BundleError:
+            raise
         except Exception as e:       # onnxruntime raises its own Fail / InvalidGraph types
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise BundleError(f"{entry.path}: onnxruntime cannot load it ({first})") from None

@@ -187,7 +187,9 @@ def test_valid_bundle_loads(bundle_dir):
     b = load_bundle(bundle_dir)
     assert b.config == CFG
     assert list(b.stages) == ["encoder", "backbone", "plan_heads", "reason"]
-    assert b.embeddings.shape == (300, CFG.backbone.dim) and isinstance(b.embeddings, np.memmap)
+    assert b.embeddings.shape == (300, CFG.backbone.dim)
+    # in memory we own, read-only (a memory map of a file truncated under the loop is a SIGBUS)
+    assert not isinstance(b.embeddings, np.memmap) and not b.embeddings.flags.writeable
     assert [p.name for p in b.stages["plan_heads"].data_files] == ["plan_heads.onnx.data"]
     assert b.weight_bytes > 0 and set(b.tolerance) == set(b.stages)
 

@@ -196,7 +196,7 @@ ROWS = {
          ["'/etc/passwd' is absolute"], "load"),
     "token table holding a pickle":
         (_pickled_embeddings, ["embed_tokens.npy: not a readable .npy",
-                               "Python objects in dtype"], "load"),
+                               "Object arrays cannot be loaded"], "load"),
     "token table truncated, rehashed":
         (_cut_rehashed("embed_tokens.npy", 5000), ["embed_tokens.npy: not a readable .npy"], "load"),
     "golden set holding a pickle":

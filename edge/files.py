@@ -1,0 +1,67 @@
+"""Reading input files into memory we own, refusing what could block or blow up. No torch.
+
+Used for replay frames (edge.sources) and the bundle's token table (runtime.bundle):
+- only a regular file is read (opened O_NONBLOCK, so a FIFO nobody writes or a device
+  is refused at once instead of blocking the reader for good), and only up to a size;
+- a .npy header is checked against the file's size before anything is allocated (a
+  header may claim any shape), and never as a memory map: a file truncated under a
+  running process is then a SIGBUS, where a copy we own cannot change.
+Errors are ValueError (FileRefused) with a one-line message; callers add the path.
+"""
+from __future__ import annotations
+
+import math
+import os
+import stat
+from pathlib import Path
+
+import numpy as np
+
+_NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0,
+                (2, 0): np.lib.format.read_array_header_2_0}
+
+
+class FileRefused(ValueError):
+    """Not a regular file, over its size limit, or a .npy whose header lies."""
+
+
+def open_regular(path: str | os.PathLike, max_bytes: int | None = None):
+    """path opened for binary reading; FileRefused unless it is a regular file of at most
+    max_bytes (OSError when it cannot be opened at all)."""
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    fd = os.open(path, flags)
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise FileRefused("not a regular file (a FIFO, socket or device)")
+        if max_bytes is not None and st.st_size > max_bytes:
+            raise FileRefused(f"{st.st_size} bytes, more than the {max_bytes} allowed")
+    except BaseException:
+        os.close(fd)
+        raise
+    return os.fdopen(fd, "rb")
+
+
+def read_npy(path: str | os.PathLike, max_bytes: int | None = None) -> np.ndarray:
+    """A .npy file read into memory (no pickle, no memory map). FileRefused or ValueError
+    for anything else, OSError when it cannot be read."""
+    with open_regular(path, max_bytes) as f:
+        version = np.lib.format.read_magic(f)
+        if version not in _NPY_HEADERS:
+            raise FileRefused(f".npy format version {version[0]}.{version[1]} is not read here")
+        shape, _, dtype = _NPY_HEADERS[version](f)
+        if dtype.hasobject:
+            raise FileRefused("Object arrays cannot be loaded when allow_pickle=False")
+        have = os.fstat(f.fileno()).st_size - f.tell()
+        need = math.prod(shape) * dtype.itemsize
+        if need != have:
+            raise FileRefused(f"the header says {list(shape)} {dtype} ({need} bytes), the file "
+                              f"holds {have} bytes of data")
+        f.seek(0)
+        return np.load(f, allow_pickle=False)
+
+
+def read_bytes(path: str | os.PathLike, max_bytes: int | None = None) -> bytes:
+    """A regular file's bytes (FileRefused / OSError as open_regular)."""
+    with open_regular(Path(path), max_bytes) as f:
+        return f.read()
