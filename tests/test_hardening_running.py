@@ -163,13 +163,13 @@ def _in_thread(fn, timeout: float = 10.0):
     return box.get("ok"), box.get("err")
 
 
-@pytest.mark.parametrize("what", ["measurements FIFO", "lidar FIFO", "camera as /dev/zero"])
+@pytest.mark.parametrize("what", ["measurements-fifo", "lidar-fifo", "camera-dev-zero"])
 def test_a_fifo_or_device_in_a_replay_is_refused_at_once(what, tmp_path):
     root = _replay(tmp_path, 1)
-    rel = {"measurements FIFO": "measurements/0000.json", "lidar FIFO": "lidar/0000.npy",
-           "camera as /dev/zero": "rgb_front/0000.npy"}[what]
+    rel = {"measurements-fifo": "measurements/0000.json", "lidar-fifo": "lidar/0000.npy",
+           "camera-dev-zero": "rgb_front/0000.npy"}[what]
     (root / rel).unlink()
-    if what.endswith("FIFO"):
+    if what.endswith("fifo"):
         os.mkfifo(root / rel)
     else:
         os.symlink("/dev/zero", root / rel)
@@ -335,12 +335,12 @@ def _check_run(out: str, rows: list[dict] | None) -> int:
     return ticks
 
 
-@pytest.mark.parametrize("fault", ["SIGINT", "SIGTERM", "full disk"])
+@pytest.mark.parametrize("fault", ["SIGINT", "SIGTERM", "full-disk"])
 def test_signal_or_full_disk_during_run_leaves_log_summary_and_controls(fault, bundle, tmp_path):
     """Before: SIGTERM was rc -15 with no summary and a log 2 ticks behind stdout;
     --log /dev/full ended the loop at tick 10 (`failed at tick 10: OSError`)."""
     log = tmp_path / "ticks.jsonl"
-    if fault == "full disk":
+    if fault == "full-disk":
         if not os.path.exists("/dev/full"):
             pytest.skip("no /dev/full here")
         proc = _start(bundle, tmp_path, "--ticks", "12", "--log", "/dev/full")
