@@ -65,3 +65,20 @@ def read_bytes(path: str | os.PathLike, max_bytes: int | None = None) -> bytes:
     """A regular file's bytes (FileRefused / OSError as open_regular)."""
     with open_regular(Path(path), max_bytes) as f:
         return f.read()
+
+
+def read_buffer(path: str | os.PathLike, max_bytes: int | None = None) -> bytearray:
+    """A regular file's bytes in one allocation of its size (a whole-file read() can hold
+    a large file two or three times over for a moment). FileRefused when it changed size
+    while read; OSError as open_regular."""
+    with open_regular(Path(path), max_bytes) as f:
+        size = os.fstat(f.fileno()).st_size
+        buf = bytearray(size)
+        view, done = memoryview(buf), 0
+        while done < size:
+            n = f.readinto(view[done:])
+            if not n:
+                raise FileRefused(f"{size} bytes when opened, {done} when read (truncated)")
+            done += n
+        view.release()
+        return buf

@@ -314,7 +314,10 @@ def _load_image(path: Path, shape: tuple[int, int, int] | None = None) -> np.nda
                 return np.array(im.convert("RGB"))
         except SourceError:
             raise
-        except Exception as e:          # UnidentifiedImageError, a truncated stream, a bomb
+        except Image.UnidentifiedImageError:
+            raise SourceError(f"{path}: not a readable {fmt} image (its content is not {fmt})") \
+                from None
+        except Exception as e:          # a truncated stream, a bomb past Pillow's own limit
             raise SourceError(f"{path}: not a readable {fmt} image "
                               f"({type(e).__name__}: {e})".splitlines()[0]) from None
 

@@ -23,7 +23,9 @@ import numpy as np
 from edge.heads import p_end_from_logits  # noqa: F401  (re-exported)
 from edge.config import N_WAYPOINTS, TOKENS_PER_FRAME, ModelConfig
 from quantize.spec import MAX_BACKBONE_T, STAGES, max_reason_t, stage_specs
-from edge.files import read_bytes
+from pathlib import Path
+
+from edge.files import read_buffer, read_bytes
 from runtime.bundle import Bundle, BundleError, check_session_io, onnx_external_locations_in
 
 METHODS = ("encode", "backbone", "plan", "reason_step")      # interface, in tick order
@@ -79,20 +81,35 @@ class _Bound:
         return views
 
 
-def read_stage(entry) -> tuple[bytes, dict[str, bytes]]:
+def read_stage(path: Path) -> tuple[bytes, dict[str, bytearray]]:
     """A stage's ONNX bytes and its external data {location: bytes}, read into memory we
-    own. Given a path, onnxruntime memory-maps external data and keeps some of it mapped
-    for the session's life: a .data file truncated under the running loop was then a
-    SIGBUS that killed the process with no control published. From memory, onnxruntime
-    copies what it needs while the session is created; a bundle file changed afterwards
-    cannot touch the loop. Costs, during creation only, one more copy of the weights."""
+    own (BundleError when they cannot be read)."""
     try:
-        model = read_bytes(entry.path)
-        data = {loc: read_bytes(entry.path.parent / loc)
+        model = read_bytes(path)
+        data = {loc: read_buffer(path.parent / loc)
                 for loc in dict.fromkeys(onnx_external_locations_in(model))}
     except (OSError, ValueError) as e:
-        raise BundleError(f"{entry.path}: cannot read the stage into memory ({e})") from None
+        raise BundleError(f"{path}: cannot read the stage into memory ({e})") from None
     return model, data
+
+
+def open_session(ort, path: Path, so, **kw):
+    """An InferenceSession whose weights onnxruntime holds in its own memory. Given a path,
+    onnxruntime memory-maps external data and keeps some of it mapped for the session's
+    life: a .data file truncated under the running loop was then a SIGBUS that killed the
+    process with no control published. So the external data is read here and handed over
+    from memory (onnxruntime copies what it needs while the session is created; our
+    buffers go when this returns): a bundle file changed afterwards cannot touch the loop.
+    Costs, while one session is created, about two more copies of that stage's external
+    data (bench/owned_weights.py); the resident set after is the same. A model with its
+    weights inline is parsed from its path (onnxruntime maps nothing then; from bytes it
+    would keep the bytes for the session's life)."""
+    model, data = read_stage(path)
+    if not data:
+        return ort.InferenceSession(str(path), sess_options=so, **kw)
+    so.add_external_initializers_from_files_in_memory(
+        list(data), list(data.values()), [len(b) for b in data.values()])
+    return ort.InferenceSession(model, sess_options=so, **kw)
 
 
 class OrtStages:
@@ -149,12 +166,8 @@ class OrtStages:
         so.enable_cpu_mem_arena = True
         so.log_severity_level = 3
         try:
-            model, data = read_stage(entry)
-            if data:
-                so.add_external_initializers_from_files_in_memory(
-                    list(data), list(data.values()), [len(b) for b in data.values()])
-            return ort.InferenceSession(model, sess_options=so, providers=self.providers,
-                                        provider_options=self.provider_options)
+            return open_session(ort, entry.path, so, providers=self.providers,
+                                provider_options=self.provider_options)
         except BundleError:
             raise
         except Exception as e:       # onnxruntime raises its own Fail / InvalidGraph types

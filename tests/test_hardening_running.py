@@ -110,9 +110,11 @@ def test_an_oversize_png_costs_no_big_allocation(tmp_path):
     pytest.importorskip("PIL")
     root = _replay(tmp_path, 1)
     _bomb_png(_as_file(root, "rgb_front/0000.png"))
-    code = ("import resource, sys; from edge.sources import ReplaySource\n"
+    # VmHWM: this interpreter's own peak (ru_maxrss would keep pytest's across exec)
+    code = ("import sys; from edge.sources import ReplaySource\n"
             "try: ReplaySource(sys.argv[1]).next_frame()\nexcept Exception as e: print(type(e).__name__)\n"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)")
+            "print(next(int(ln.split()[1]) // 1024 for ln in open('/proc/self/status')"
+            " if ln.startswith('VmHWM:')))")
     out = subprocess.run([sys.executable, "-c", code, str(root)], capture_output=True, text=True,
                          timeout=120, cwd=ROOT)
     kind, peak_mb = out.stdout.split()
