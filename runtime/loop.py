@@ -874,15 +874,14 @@ class Loop:
             next_slot += rec.skipped_slots * self.period_s
         self._slot = next_slot
         self._n += 1
+        if self._observer_note:                    # seen by this tick's observers (the log)
+            rec.warning = f"{rec.warning}; {self._observer_note}" if rec.warning \
+                else self._observer_note
+            self._observer_note = None
         self.summary.add(rec)
         self.summary.peak_rss_mb = self.memory.peak_mb
         self.summary.rss_growth_mb = self.memory.growth_mb
         self.summary.wall_s = now - self._t0
-        if self._observer_note:                    # seen by this tick's observers (the log)
-            rec.warning = f"{rec.warning}; {self._observer_note}" if rec.warning \
-                else self._observer_note
-            self.summary.warnings += 1
-            self._observer_note = None
         for fn in self.observers:
             self._notify(fn, rec)
 
