@@ -378,7 +378,6 @@ def _run_main(args, signals: SignalStop) -> int:
 
 
 def _run_loop(args, loop, profile, bundle, status, out: Out, note) -> int:
-    from runtime.loop import FIRST_FRAME_WAIT_S
     from runtime.memory import MemoryBudgetError
 
     say = (lambda *a: None) if args.quiet else out.say
@@ -397,7 +396,7 @@ def _run_loop(args, loop, profile, bundle, status, out: Out, note) -> int:
         f"{budget:.0f} MB; tick {profile.loop.tick_hz:g} Hz, planning deadline "
         f"{profile.loop.planning_deadline_ms_p99:g} ms")
     if not report.first_frame:
-        say(f"note: no frame from the source within {FIRST_FRAME_WAIT_S:g} s; ticking with "
+        say(f"note: no frame from the source within {loop.first_frame_wait_s:g} s; ticking with "
             f"SAFE_STOP until frames arrive")
     try:
         if args.log:
