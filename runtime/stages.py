@@ -16,16 +16,15 @@ import os
 import time
 import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from edge.heads import p_end_from_logits  # noqa: F401  (re-exported)
 from edge.config import N_WAYPOINTS, TOKENS_PER_FRAME, ModelConfig
-from quantize.spec import MAX_BACKBONE_T, STAGES, max_reason_t, stage_specs
-from pathlib import Path
-
 from edge.files import read_buffer, read_bytes
+from quantize.spec import MAX_BACKBONE_T, STAGES, max_reason_t, stage_specs
 from runtime.bundle import Bundle, BundleError, check_session_io, onnx_external_locations_in
 
 METHODS = ("encode", "backbone", "plan", "reason_step")      # interface, in tick order
