@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import mmap
 import re
 import zipfile
 import zlib
@@ -28,6 +27,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import numpy as np
 
 from edge.config import ConfigError, ModelConfig
+from edge.files import ZIP_MAGIC, read_npy, read_npy_header
 from quantize.spec import STAGES, TensorSpec, stage_specs
 
 FORMAT = "dsdrive-edge-bundle"
@@ -43,8 +43,6 @@ MANIFEST_MAX_DEPTH = 32               # nesting of objects and lists (ours: 6)
 TENSOR_MAX_BYTES = 4 << 30            # one I/O tensor of the table (smol's KV cache: 12 MB)
 GOLDEN_MAX_BYTES = 1 << 30            # one golden array (the table's shape bounds it first)
 MAX_TOLERANCE = 1e3                   # golden atol; see also golden_check's relative rule
-NPY_MAGIC = b"\x93NUMPY"
-ZIP_MAGIC = b"PK\x03\x04"
 ORT_TYPES = {"tensor(float)": "float32", "tensor(float16)": "float16",
              "tensor(double)": "float64", "tensor(int64)": "int64", "tensor(int32)": "int32",
              "tensor(int8)": "int8", "tensor(uint8)": "uint8", "tensor(bool)": "bool"}
@@ -82,7 +80,7 @@ class Bundle:
     manifest: dict
     config: ModelConfig
     stages: dict[str, StageEntry]       # STAGES order
-    embeddings: np.ndarray              # [V, D] memory-mapped, read-only
+    embeddings: np.ndarray              # [V, D], read into memory we own (no memory map)
     tokenizer_path: Path
     golden_path: Path
     tolerance: dict[str, float]         # stage -> atol of the golden check
@@ -365,55 +363,25 @@ def _read_embeddings(root, real_root, emb: dict, files, cfg: ModelConfig) -> np.
     if not isinstance(emb, dict) or "file" not in emb:
         raise BundleError(f"{root / MANIFEST}: embeddings must be {{file, dtype, shape}}")
     path = _listed(root, real_root, emb["file"], files, "embeddings")
-    try:
-        with open(path, "rb") as f:
-            shape, dtype, offset = read_npy_header(f)
-        size = path.stat().st_size
+    try:        # into memory we own: a memory map of a file truncated under the loop is a SIGBUS
+        table = read_npy(path)
     except (ValueError, OSError, EOFError) as e:
-        raise BundleError(f"{path}: not a readable .npy ({_first_line(e)})") from None
-    want = (cfg.backbone.vocab_size, cfg.backbone.dim)
+        raise BundleError(f"{path}: not a readable .npy ({e})") from None
+    want, shape, dtype = (cfg.backbone.vocab_size, cfg.backbone.dim), table.shape, table.dtype
     if shape != want or list(shape) != emb.get("shape") \
             or dtype.name != emb.get("dtype") or dtype.name not in ("float32", "float16"):
         raise BundleError(f"{path}: {dtype.name} {list(shape)}, the manifest says "
                           f"{emb.get('dtype')} {emb.get('shape')} and the model {list(want)} "
                           f"(float32 or float16)")
-    if size != offset + math.prod(shape) * dtype.itemsize:
-        raise BundleError(f"{path}: not a readable .npy ({size} bytes, the header needs "
-                          f"{offset + math.prod(shape) * dtype.itemsize})")
-    # The exact format checked above: mapped as raw rows, never sniffed by np.load.
-    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape)
+    table.flags.writeable = False           # shared by the planner and the reasoner
+    return table
 
 
-# --- .npy and .npz, read by their exact format ----------------------------------------
+# --- .npz, read by its exact format ---------------------------------------------------
 
 def _first_line(e: BaseException) -> str:
     text = str(e).strip()
     return text.splitlines()[0] if text else type(e).__name__
-
-
-def read_npy_header(f) -> tuple[tuple[int, ...], np.dtype, int]:
-    """(shape, dtype, data offset) of the .npy at f's position; ValueError unless it is a
-    C-order .npy of plain numbers (a zip, a pickle or an object dtype is refused)."""
-    start = f.tell()
-    magic = f.read(len(NPY_MAGIC))
-    if magic != NPY_MAGIC:
-        kind = "a zip (.npz)" if magic[:4] == ZIP_MAGIC else "empty" if not magic else "not .npy"
-        raise ValueError(f"{kind}, not an .npy array")
-    f.seek(start)
-    major, _ = np.lib.format.read_magic(f)
-    if major == 1:
-        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-    elif major in (2, 3):
-        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-    else:
-        raise ValueError(f"npy version {major} unknown")
-    if dtype.hasobject:
-        raise ValueError("holds Python objects in dtype (Object arrays cannot be loaded)")
-    if fortran:
-        raise ValueError("Fortran-ordered array")
-    if not all(isinstance(x, int) and x >= 0 for x in shape):
-        raise ValueError(f"bad shape {shape}")
-    return tuple(shape), dtype, f.tell() - start
 
 
 class NpzReader:
@@ -486,16 +454,17 @@ def _external_data(root: Path, real_root: Path, onnx_path: Path, files: dict[str
 def onnx_external_locations(path: Path) -> list[str]:
     """The `location` of every tensor stored as external data in the ONNX file at path."""
     with open(path, "rb") as f:
-        if f.seek(0, 2) == 0:
-            raise ValueError("empty file")
-        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-            buf = memoryview(mm)
-            try:
-                out: list[str] = []
-                _walk(buf, 0, len(buf), "model", out)
-                return out
-            finally:
-                buf.release()
+        return onnx_external_locations_in(f.read())
+
+
+def onnx_external_locations_in(model: bytes) -> list[str]:
+    """onnx_external_locations of an ONNX model's bytes (read, never memory-mapped: a
+    file truncated while mapped is a SIGBUS)."""
+    if not model:
+        raise ValueError("empty file")
+    out: list[str] = []
+    _walk(memoryview(model), 0, len(model), "model", out)
+    return out
 
 
 # message -> {field number: message type of that (repeated) field}; only the paths that
