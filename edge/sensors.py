@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from edge.config import FRONT_SIZE, MAX_POINTS, POINT_FEATURES, SIDE_SIZE
 from edge.imageops import resize_crop
+
+if TYPE_CHECKING:
+    from edge.drive import DriveTruth
 
 # Camera geometry: name -> raw (H, W, 3). Raw RGB, H x W x 3, uint8.
 FRONT_SHAPE = (900, 1200, 3)
@@ -67,6 +71,7 @@ class Frame:
     instruction: str
     notice: str | None = None    # None when no notice arrived with this frame
     timestamp: float = 0.0       # s
+    truth: "DriveTruth | None" = None   # ground truth (pose, end, scene); never a model input
 
 
 def _check_text(name: str, text: object) -> None:

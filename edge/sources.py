@@ -9,11 +9,13 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Iterable, Iterator, Protocol
 
 import numpy as np
 
+from edge.drive import LANE_WIDTH, ROAD_HALF_WIDTH, Drive, DriveTruth
 from edge.sensors import FRONT_SHAPE, SIDE_SHAPE, Frame
 
 DEFAULT_INSTRUCTIONS: tuple[str, ...] = (
@@ -53,18 +55,6 @@ _GROUND_POINTS = 22_000
 _ROOF_POINTS = 60            # returns from the ego car's roof (inside the ego box)
 _BOX_POINTS = 600            # per vehicle
 _LIDAR_Z = -2.5              # m: ground below the LiDAR (mounted at 2.5 m)
-
-
-def _speed_at(t: float) -> float:
-    """Smooth speed profile, m/s, always in [0.5, 11.5]."""
-    a, b = 2 * math.pi / 40.0, 2 * math.pi / 13.0
-    return 6.0 + 4.0 * math.sin(a * t) + 1.5 * math.sin(b * t)
-
-
-def _distance_at(t: float) -> float:
-    """Integral of _speed_at from 0 to t, m."""
-    a, b = 2 * math.pi / 40.0, 2 * math.pi / 13.0
-    return 6.0 * t + 4.0 * (1 - math.cos(a * t)) / a + 1.5 * (1 - math.cos(b * t)) / b
 
 
 def _vertical_gradient(h: int, w: int, top, bottom) -> np.ndarray:
@@ -130,31 +120,39 @@ def _box_template(rng: np.random.Generator) -> np.ndarray:
 
 
 class SyntheticSource:
-    """A deterministic, plausible drive: frame i depends only on (seed, i).
+    """A deterministic, plausible drive with ground truth: frame i depends only on (seed, i).
 
-    Cameras: sky / grass / road with lane dashes that move with the distance driven, a
-    lead vehicle whose size follows its LiDAR distance, side and rear views sliding along
-    a street of buildings. LiDAR (raw frame, before preprocess's -90 deg rotation: +y
-    forward, +x left, z up, ground at -2.5 m): ~22k ground points, ~60 roof returns inside
-    the ego box, 4 vehicles (lead, oncoming, two parked) of 600 points each. Speed
-    follows a smooth profile in [0.5, 11.5] m/s. timestamp = i / tick_hz. The
-    instruction cycles through `instructions`, changing every `instruction_every` frames;
-    a notice arrives on frames 75, 225, 375, ...
+    The scene comes from `edge.drive.Drive`: a road that curves, the ego following it at a
+    speed set by a car-following model behind a lead vehicle that slows and stops, lane
+    changes the instruction asks for. Cameras: sky / grass / a 3-lane road that bends with
+    the road ahead, lane dashes that move with the distance driven, the lead vehicle drawn
+    at its distance and side, side and rear views sliding along a street of buildings.
+    LiDAR (raw frame, before preprocess's -90 deg rotation: +y forward, +x left, z up,
+    ground at -2.5 m): ~22k ground points, ~60 roof returns inside the ego box, curb and
+    lane-line returns along the road, 4 vehicles (lead, oncoming, two parked) of 600
+    points each. timestamp = i / tick_hz; a notice arrives on frames 75, 225, 375, ...
+    Each frame carries `truth` (edge.drive.DriveTruth: pose, end, lane, lead vehicle).
+
+    With `instructions` (and `instruction_every`, default 300) given, the instruction text
+    instead cycles through them every `instruction_every` frames and `truth.end` is False:
+    the drive's manoeuvres then do not follow the text (for tests of history resets).
     """
 
     def __init__(self, seed: int = 0, tick_hz: float = 10.0,
-                 instructions: tuple[str, ...] = DEFAULT_INSTRUCTIONS,
-                 instruction_every: int = 300):
+                 instructions: tuple[str, ...] | None = None,
+                 instruction_every: int | None = None):
         if not tick_hz > 0:
             raise ValueError(f"tick_hz must be > 0, got {tick_hz}")
-        if not instructions:
-            raise ValueError("instructions must not be empty")
-        if instruction_every < 1:
+        if instruction_every is not None and instruction_every < 1:
             raise ValueError(f"instruction_every must be >= 1, got {instruction_every}")
+        if instruction_every is not None and instructions is None:
+            instructions = DEFAULT_INSTRUCTIONS
+        if instructions is not None and not instructions:
+            raise ValueError("instructions must not be empty")
         self.seed = int(seed)
         self.tick_hz = float(tick_hz)
-        self.instructions = tuple(instructions)
-        self.instruction_every = int(instruction_every)
+        self.instructions = None if instructions is None else tuple(instructions)
+        self.instruction_every = int(instruction_every or 300)
         self.index = 0                                   # next frame next_frame() returns
         rng = np.random.default_rng(self.seed)
         self._front = _front_bases(rng)
@@ -169,19 +167,39 @@ class SyntheticSource:
                                      np.full((_ROOF_POINTS, 1), -0.9),
                                      np.full((_ROOF_POINTS, 1), 0.5)], 1).astype(np.float32)
         self._box = _box_template(rng).astype(np.float32)
+        self.drive = Drive(np.random.default_rng((self.seed, 7919)), self.tick_hz)
 
-    # -- the scene at time t
-    def _vehicles(self, t: float, travelled: float) -> list[tuple[float, float]]:
-        """(x left, y ahead) in m of: lead, oncoming, two parked."""
-        lead = (0.0, 14.0 + 6.0 * math.sin(2 * math.pi * t / 25.0))
-        oncoming = (3.5, 60.0 - (travelled + 10.0 * t) % 110.0)
-        parked = [(-5.0, 45.0 - (travelled + k * 40.0) % 80.0) for k in (0, 1)]
-        return [lead, oncoming] + parked
+    # -- the scene at frame i
+    def _vehicles(self, i: int, t: float) -> list[tuple[float, float]]:
+        """(x left, y ahead) in m, sensor frame, of: lead, oncoming, two parked."""
+        lead_s, lead_d = self.drive.frame(i)["lead"]
+        ego_s = _ego_s(self.drive, i)
+        road_s = np.array([lead_s, ego_s + 60.0 - (10.0 * t) % 110.0,
+                           *(ego_s + 45.0 - (ego_s + k * 40.0) % 80.0 for k in (0, 1))])
+        road_d = np.array([lead_d, 3 * LANE_WIDTH, -ROAD_HALF_WIDTH - 1.8,
+                           -ROAD_HALF_WIDTH - 1.8])
+        pts = self.drive.ego_frame_points(i, road_s, road_d)
+        return [(float(x), float(y)) for x, y in pts]
 
-    def _lidar(self, rng: np.random.Generator, cars: list[tuple[float, float]]) -> np.ndarray:
+    def _road_points(self, i: int) -> np.ndarray:
+        """[K, 4] curb (both edges, 0.15 m high) and dashed lane-line returns, sensor frame."""
+        ego_s = _ego_s(self.drive, i)
+        s = ego_s + np.arange(-10.0, 45.0, 0.5)
+        edge = np.concatenate([self.drive.ego_frame_points(i, s, np.full_like(s, d))
+                               for d in (ROAD_HALF_WIDTH, -ROAD_HALF_WIDTH)])
+        dashed = s[(s % _DASH_PERIOD) < _DASH_PERIOD / 2]
+        lines = np.concatenate([self.drive.ego_frame_points(i, dashed, np.full_like(dashed, d))
+                                for d in (LANE_WIDTH / 2, -LANE_WIDTH / 2)])
+        z = np.concatenate([np.full(len(edge), _LIDAR_Z + 0.15), np.full(len(lines), _LIDAR_Z)])
+        inten = np.concatenate([np.full(len(edge), 0.5), np.full(len(lines), 0.95)])
+        xy = np.concatenate([edge, lines])
+        return np.concatenate([xy, z[:, None], inten[:, None]], 1).astype(np.float32)
+
+    def _lidar(self, rng: np.random.Generator, cars: list[tuple[float, float]],
+               road: np.ndarray) -> np.ndarray:
         ground = self._ground.copy()
         ground[:, 2] += rng.normal(0.0, 0.03, len(ground)).astype(np.float32)
-        parts = [ground, self._roof]
+        parts = [ground, self._roof, road]
         for cx, cy in cars:
             pts = np.empty((_BOX_POINTS, 4), np.float32)
             pts[:, :3] = self._box
@@ -192,18 +210,34 @@ class SyntheticSource:
             parts.append(pts)
         return np.concatenate(parts)
 
-    def _front_image(self, travelled: float, lead: tuple[float, float], colour) -> np.ndarray:
+    def _front_image(self, i: int, travelled: float, lead: tuple[float, float],
+                     colour) -> np.ndarray:
         phase = int((travelled % _DASH_PERIOD) / _DASH_PERIOD * _DASH_PHASES) % _DASH_PHASES
-        img = self._front[_DASH_PHASES - 1 - phase].copy()
+        base = self._front[_DASH_PHASES - 1 - phase]
+        h, w, _ = base.shape
+        # bend the road: each ground row (distance z ahead) shifts by the centre lane's
+        # lateral position at z in the ego frame (curvature, heading, lane offset)
+        ego_s = _ego_s(self.drive, i)
+        centre = self.drive.ego_frame_points(i, ego_s + np.arange(0.0, 70.0, 1.0),
+                                             np.zeros(70))            # [70, (left, ahead)]
+        rows = np.arange(_HORIZON + 1, h)
+        z = _FOCAL * _CAM_HEIGHT / (rows - _HORIZON)
+        order = np.argsort(centre[:, 1])
+        left = np.interp(np.minimum(z, 60.0), centre[order, 1], centre[order, 0])
+        shift = np.round(left * _FOCAL / z).astype(np.int64)           # px, + = road to the left
+        cols = np.clip(np.arange(w)[None, :] + shift[:, None], 0, w - 1)
+        img = base.copy()
+        img[_HORIZON + 1:] = base[rows[:, None], cols]
         x, y = lead
         if y > 3.0:                                       # draw the lead car's rear
-            w = int(_FOCAL * 1.9 / y)
-            h = int(_FOCAL * 1.5 / y)
+            cw = int(_FOCAL * 1.9 / y)
+            ch = int(_FOCAL * 1.5 / y)
             bottom = min(_HORIZON + int(_FOCAL * _CAM_HEIGHT / y), img.shape[0])
             cx = img.shape[1] // 2 - int(_FOCAL * x / y)
-            top, left = max(bottom - h, 0), max(cx - w // 2, 0)
-            img[top:bottom, left:cx + w // 2] = colour
-            img[top + h // 4:top + h // 2, left + w // 8:cx + w // 2 - w // 8] = (40, 50, 60)
+            top, lft = max(bottom - ch, 0), max(cx - cw // 2, 0)
+            img[top:bottom, lft:max(cx + cw // 2, 0)] = colour
+            img[top + ch // 4:top + ch // 2,
+                lft + cw // 8:max(cx + cw // 2 - cw // 8, 0)] = (40, 50, 60)
         return img
 
     def _side_image(self, offset: float) -> np.ndarray:
@@ -214,24 +248,36 @@ class SyntheticSource:
     def frame_at(self, i: int) -> Frame:
         """Frame i of this drive (pure: same seed and i give equal arrays)."""
         t = i / self.tick_hz
-        travelled = _distance_at(t)
+        state = self.drive.frame(i)
+        travelled = _ego_s(self.drive, i)
         rng = np.random.default_rng((self.seed, i))
-        cars = self._vehicles(t, travelled)
+        cars = self._vehicles(i, t)
         px_per_m = 25.0                                   # side scenery slides with distance
         notice = None
         if i % NOTICE_EVERY == NOTICE_EVERY // 2:
             notice = DEFAULT_NOTICES[(i // NOTICE_EVERY) % len(DEFAULT_NOTICES)]
+        truth = state["truth"]
+        if self.instructions is None:
+            instruction = state["instruction"]
+        else:
+            instruction = self.instructions[(i // self.instruction_every) % len(self.instructions)]
+            truth = replace(truth, end=False)
         return Frame(
-            front=self._front_image(travelled, cars[0], self._car_colours[0]),
+            front=self._front_image(i, travelled, cars[0], self._car_colours[0]),
             left=self._side_image(travelled * px_per_m),
             right=self._side_image(-travelled * px_per_m + 400),
             rear=self._side_image(travelled * px_per_m * 0.5 + 800),
-            lidar=self._lidar(rng, cars),
-            speed=_speed_at(t),
-            instruction=self.instructions[(i // self.instruction_every) % len(self.instructions)],
+            lidar=self._lidar(rng, cars, self._road_points(i)),
+            speed=float(state["speed"]),
+            instruction=instruction,
             notice=notice,
             timestamp=t,
+            truth=truth,
         )
+
+    def waypoints_at(self, i: int) -> np.ndarray:
+        """Ground-truth waypoints [5, 2] of frame i (m; +x right, forward -y)."""
+        return self.drive.waypoints(i)
 
     def next_frame(self) -> Frame:
         frame = self.frame_at(self.index)
@@ -243,6 +289,11 @@ class SyntheticSource:
 
     def __next__(self) -> Frame:
         return self.next_frame()
+
+
+def _ego_s(drive: Drive, i: int) -> float:
+    """Ego arc length along the road at frame i, m."""
+    return float(drive.frame(i)["s"])
 
 
 # -------------------------------------------------------------------------------- replay
@@ -288,11 +339,15 @@ class ReplaySource:
         root/rgb_rear/NNNN.(npy|png|jpg)
         root/lidar/NNNN.npy                  [N, >=4] float x, y, z, intensity, ...
         root/measurements/NNNN.json          {"speed": m/s, "instruction": str,
-                                              "notice": str | null, "timestamp": s (optional)}
+                                              "notice": str | null, "timestamp": s (optional),
+                                              ground truth (optional, edge.drive.DriveTruth):
+                                              "x", "y" m, "theta" rad, "end", "lane", ...}
 
     NNNN is the frame number (any number of digits); the frames are those with a
     measurements file, and each must have all the other files. A missing timestamp is
     NNNN / tick_hz; an empty notice is None. .png/.jpg need Pillow (PILLOW_HINT).
+    A frame whose measurements have x, y and theta carries `truth` (else None): training
+    computes its waypoint targets from the poses of the frames after it.
     Files are read lazily, one frame per next_frame(); all paths are checked up front.
     """
 
@@ -349,7 +404,8 @@ class ReplaySource:
         ts = m.get("timestamp")
         return Frame(**images, lidar=lidar, speed=m["speed"], instruction=m["instruction"],
                      notice=m.get("notice") or None,
-                     timestamp=float(ts) if ts is not None else n / self.tick_hz)
+                     timestamp=float(ts) if ts is not None else n / self.tick_hz,
+                     truth=DriveTruth.from_measurements(m))
 
     def next_frame(self) -> Frame:
         """The next frame; StopIteration after the last."""
@@ -384,6 +440,8 @@ def write_replay(frames: Iterable[Frame], root: str | os.PathLike) -> int:
         np.save(root / LIDAR_DIR / f"{name}.npy", f.lidar)
         meas = {"speed": float(f.speed), "instruction": f.instruction, "notice": f.notice,
                 "timestamp": float(f.timestamp)}
+        if f.truth is not None:                  # pose (x, y, theta), end, scene facts
+            meas.update(f.truth.to_measurements())
         (meas_dir / f"{name}.json").write_text(json.dumps(meas), encoding="utf-8")
         count += 1
     return count
