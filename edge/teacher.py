@@ -1,0 +1,83 @@
+"""The teacher for the reasoning head: think-and-answer text from ground truth (no torch).
+
+DSDrive's teacher (MODEL_SPEC 9) is a VLM prompted in four parts (scene, key objects,
+plan, explanation) with the ground-truth waypoints, so its answer ends in them. This one
+writes the same parts from `edge.drive.DriveTruth` with templates, short enough that the
+whole answer fits `ReasoningConfig.max_new_tokens` (128 SmolLM2 tokens for smol; the
+waypoints alone take about 65, digits being single tokens). The final answer is
+`edge.answer.format_waypoints` of the waypoints rounded to 0.1 m: finer digits are noise
+a head cannot read from one frame, and 0.1 m is well inside the 0.5 m answer goal.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from edge.answer import format_waypoints
+from edge.drive import DriveTruth
+
+WAYPOINT_ROUNDING = 0.1      # m
+_LANES = ("left", "middle", "right")
+
+_SCENE = {
+    "straight": ("The road ahead is straight.", "We are on a straight road."),
+    "left": ("The road bends to the left.", "The road curves left ahead."),
+    "right": ("The road bends to the right.", "The road curves right ahead."),
+}
+_LEAD = {
+    "none": ("No vehicle is ahead in our lane.", "Our lane ahead is clear."),
+    "stopped": ("A stopped car is {d} m ahead.", "The car {d} m ahead has stopped."),
+    "moving": ("A car is {d} m ahead in our lane.", "The lead car is {d} m ahead."),
+}
+_LANE = ("We are in the {lane} lane.", "We drive in the {lane} lane.")
+_PLAN = {
+    "done": "The instruction is complete.",
+    "stay": "Stay stopped behind it.",
+    "stop": "Slow down and stop behind it.",
+    "slow": "Slow down.",
+    "faster": "Speed up.",
+    "keep": "Keep the current speed.",
+    "change_left": "Change to the left lane.",
+    "change_right": "Change to the right lane.",
+}
+
+
+def _scene(curvature: float) -> str:
+    if abs(curvature) < 1 / 400:
+        return "straight"
+    return "left" if curvature > 0 else "right"
+
+
+def plan_of(truth: DriveTruth, speed: float, waypoints: np.ndarray) -> str:
+    """A plan key of _PLAN from the ground truth and its waypoints [5, 2]."""
+    wp = np.asarray(waypoints, np.float64)
+    v_end = float(np.linalg.norm(wp[4] - wp[3])) / 0.5          # m/s, 2-2.5 s ahead
+    if truth.end:
+        return "done"
+    if truth.manoeuvre in ("change_left", "change_right") and abs(wp[4, 0]) > 1.0:
+        return truth.manoeuvre
+    lead = truth.lead_distance is not None
+    if lead and speed < 0.5 and v_end < 0.5:
+        return "stay"
+    if lead and v_end < 1.0:
+        return "stop"
+    if v_end < speed - 1.0:
+        return "slow"
+    if v_end > speed + 1.0:
+        return "faster"
+    return "keep"
+
+
+def teacher_text(truth: DriveTruth, speed: float, waypoints: np.ndarray, variant: int) -> str:
+    """Think-and-answer text for one frame; `variant` picks the templates (deterministic)."""
+    pick = lambda options, k: options[(variant >> k) % len(options)]
+    scene = pick(_SCENE[_scene(truth.road_curvature)], 0)
+    if truth.lead_distance is None:
+        lead = pick(_LEAD["none"], 1)
+    else:
+        kind = "stopped" if (truth.lead_speed or 0.0) < 0.2 else "moving"
+        lead = pick(_LEAD[kind], 1).format(d=int(round(truth.lead_distance)))
+    lane = pick(_LANE, 2).format(lane=_LANES[min(max(truth.lane, 0), 2)])
+    plan = _PLAN[plan_of(truth, speed, waypoints)]
+    step = WAYPOINT_ROUNDING
+    rounded = np.round(np.asarray(waypoints, np.float64) / step) * step
+    return f"{scene} {lead} {lane} Plan: {plan} {format_waypoints(rounded)}"
