@@ -15,12 +15,14 @@ COMMANDS = {
     "run": ("runtime.run_cli", "add_run_parser", "run_main"),
     "profile": ("runtime.profile_cli", "add_profile_parser", "profile_main"),
     "inspect": ("edge.inspect_cmd", "add_inspect_parser", "inspect_main"),
+    "train": ("edge.training.cli", "add_train_parser", "train_main"),
 }
 SUMMARY = {
     "quantize": "export the model in stages and quantize them into a verified bundle",
     "run": "run the real-time planning + reasoning loop on a bundle",
     "profile": "measure a bundle against a target profile; exit 1 when a target is missed",
     "inspect": "parameter counts of a preset, or the manifest of a bundle",
+    "train": "fit the waypoint, end and reasoning heads on drives with ground truth",
 }
 
 

@@ -23,7 +23,9 @@ class WeightSources:
     """Where each part's weights come from; None leaves the part at its seeded init."""
     backbone: str | None = None    # "smollm2", a .gguf file, or a Hugging Face folder
     vision: str | None = None      # LMDrive vision-encoder-r50.pth.tar
-    lmdrive: str | None = None     # LMDrive *-checkpoint.pth (Q-Former, projection, heads)
+    lmdrive: str | None = None     # LMDrive *-checkpoint.pth (Q-Former, projection, heads),
+                                   # or a .safetensors in its key names with any of those
+                                   # parts (+ reasoning_head), e.g. `dsdrive-edge train`'s
     reasoning: str | None = None   # .safetensors with `reasoning_head.*` keys
 
     @staticmethod
@@ -56,7 +58,52 @@ def _load_backbone(model: DSDrive, src: str) -> str:
     return f"{'gguf' if path.suffix == '.gguf' else 'hf'}:{path.name}"
 
 
-def _load_lmdrive(model: DSDrive, src: str) -> str:
+def _load_partial_safetensors(model: DSDrive, src: str) -> str:
+    """A .safetensors in LMDrive key names holding any of its parts (and DSDrive's
+    `reasoning_head`), e.g. `dsdrive-edge train`'s heads; absent parts stay seeded.
+    Returns {part: provenance}, from the file's metadata for the loaded parts."""
+    from safetensors import safe_open
+    from edge.weights.safe import read_safetensors
+    state = read_safetensors(src)
+    with safe_open(src, "pt") as f:
+        meta = f.metadata() or {}
+    loaded = []
+    for part in (*LMDRIVE_PARTS, "reasoning_head"):
+        if part == "query_tokens":
+            if part in state:
+                if tuple(state[part].shape) != tuple(model.query_tokens.shape):
+                    raise CheckpointError(f"{src}: key 'query_tokens' has shape "
+                                          f"{list(state[part].shape)}, the model needs "
+                                          f"{list(model.query_tokens.shape)}")
+                with torch.no_grad():
+                    model.query_tokens.copy_(state[part])
+                loaded.append(part)
+        elif any(k.startswith(part + ".") for k in state):
+            load_into(getattr(model, part), state, src, prefix=part + ".", strict=True)
+            loaded.append(part)
+    known = (*LMDRIVE_PARTS, "reasoning_head")
+    extra = [k for k in state if k.split(".")[0] not in known]
+    if extra:
+        raise CheckpointError(f"{src}: unexpected key {extra[0]!r}")
+    if not loaded:
+        raise CheckpointError(f"{src}: none of {', '.join(known)} in the file")
+    seeded = [p for p in LMDRIVE_PARTS if p not in loaded]
+    trained = f"safetensors:{Path(src).name}" + (f", trained on {meta['data']}"
+                                                  if meta.get("data") else "")
+    return {p: trained for p in loaded} | {p: UNTRAINED for p in seeded}
+
+
+def _describe(parts: dict[str, str]) -> str:
+    """{part: source} -> 'a, b: source; c: other' (parts grouped by source)."""
+    groups: dict[str, list[str]] = {}
+    for part, src in parts.items():
+        groups.setdefault(src, []).append(part)
+    return "; ".join(f"{', '.join(ps)}: {src}" for src, ps in groups.items())
+
+
+def _load_lmdrive(model: DSDrive, src: str) -> str | dict[str, str]:
+    if str(src).endswith(".safetensors"):
+        return _load_partial_safetensors(model, src)
     state = read_torch_checkpoint(src, "model")
     for part in LMDRIVE_PARTS:
         if part == "query_tokens":
@@ -92,7 +139,12 @@ def build_model(cfg: ModelConfig, weights: WeightSources | None = None) -> tuple
         load_vision_encoder(model.visual_encoder, weights.vision)
         prov["vision"] = f"lmdrive:{Path(weights.vision).name}"
     if weights.lmdrive:
-        prov["qformer_and_heads"] = _load_lmdrive(model, weights.lmdrive)
+        got = _load_lmdrive(model, weights.lmdrive)
+        if isinstance(got, dict):                 # a partial safetensors: say part by part
+            if "reasoning_head" in got:
+                prov["reasoning"] = got.pop("reasoning_head")
+            got = _describe(got)
+        prov["qformer_and_heads"] = got
     if weights.reasoning:
         prov["reasoning"] = _load_reasoning(model, weights.reasoning)
     return model, prov

@@ -1,0 +1,183 @@
+"""`train` end to end: sources -> cached frozen features -> fitted heads -> held-out
+metrics -> a safetensors checkpoint in LMDrive's key names + a JSON report.
+
+Library code: raises TrainError / TrainingDataError (one line); edge/training/cli.py prints.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from edge.config import get_preset
+from edge.training.features import TrainingDataError, cache_dir, load_samples, parse_sources
+from edge.training.fit import Dataset, FitOptions, fit
+
+CHECKPOINT_FORMAT = "dsdrive-edge-heads"
+TRAINED_PARTS = ("waypoints_predictor", "end_predictor", "reasoning_head")
+FROZEN_PARTS = ("query_tokens", "ln_vision", "Qformer", "llm_proj")
+
+
+class TrainError(ValueError):
+    """train cannot run as asked (one-line message)."""
+
+
+@dataclass
+class TrainOptions:
+    preset: str = "smol"
+    sources: list[str] = field(default_factory=lambda: ["synthetic:0-3"])
+    holdout: list[str] = field(default_factory=lambda: ["synthetic:1000"])
+    out: Path = Path("heads.safetensors")
+    frames: int = 400                 # per synthetic seed (10 Hz)
+    answers: int = 20                 # held-out key frames decoded greedily
+    fit: FitOptions = field(default_factory=FitOptions)
+    threads: int = 1
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path
+    report_path: Path
+    report: dict
+    losses: list[dict]
+
+
+def report_path_for(out: Path) -> Path:
+    return out.with_suffix(".json")
+
+
+def is_ours(path: Path) -> bool:
+    """A safetensors file this command wrote (its metadata says so)."""
+    try:
+        from safetensors import safe_open
+        with safe_open(str(path), "pt") as f:
+            return (f.metadata() or {}).get("format") == CHECKPOINT_FORMAT
+    except Exception:
+        return False
+
+
+def check_output(out: Path) -> None:
+    """Before any long work: the path is a .safetensors we may write (never overwrite a
+    file we did not write), and its folder can be created."""
+    if out.suffix != ".safetensors":
+        raise TrainError(f"--out {out}: the checkpoint must end in .safetensors")
+    if out.is_dir():
+        raise TrainError(f"--out {out} is a directory")
+    if out.exists() and not is_ours(out):
+        raise TrainError(f"--out {out} exists and was not written by dsdrive-edge train; "
+                         "refusing to overwrite it")
+    rep = report_path_for(out)
+    if rep.exists():
+        try:
+            ours = json.loads(rep.read_text()).get("format") == CHECKPOINT_FORMAT + "-report"
+        except (OSError, ValueError, AttributeError):
+            ours = False
+        if not ours:
+            raise TrainError(f"{rep} exists and was not written by dsdrive-edge train; "
+                             "refusing to overwrite it")
+    parent = out.parent if str(out.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TrainError(f"--out {out}: cannot create its folder ({e.strerror})") from None
+    if not os.access(parent, os.W_OK):
+        raise TrainError(f"--out {out}: folder {parent} is not writable")
+
+
+def save_checkpoint(model, out: Path, meta: dict) -> None:
+    """The trained heads (LMDrive / DSDrive key names) as safetensors, written atomically."""
+    from safetensors.torch import save_file
+    state = {}
+    for part in TRAINED_PARTS:
+        for k, v in getattr(model, part).state_dict().items():
+            state[f"{part}.{k}"] = v.detach().contiguous().clone()
+    tmp = out.with_name(out.name + ".part")
+    save_file(state, str(tmp), metadata={"format": CHECKPOINT_FORMAT,
+                                         **{k: str(v) for k, v in meta.items()}})
+    os.replace(tmp, out)
+
+
+def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
+          status: Callable[[str], None] = lambda m: None) -> TrainResult:
+    """Fit the planning and reasoning heads of `opts.preset`; see the module docstring."""
+    from edge.model.build import build_model, default_weights
+    from edge.paths import home
+    from quantize.pipeline import load_tokenizer
+    from edge.training.evaluate import answer_metrics, planning_metrics, teacher_forced_accuracy
+
+    t_all = time.perf_counter()
+    try:
+        cfg = get_preset(opts.preset)
+    except ValueError as e:
+        raise TrainError(str(e)) from None
+    check_output(Path(opts.out))
+    train_drives = parse_sources(opts.sources, opts.frames)
+    held_drives = parse_sources(opts.holdout, opts.frames)
+    overlap = {d.tag for d in train_drives} & {d.tag for d in held_drives}
+    if overlap:
+        raise TrainError(f"held-out drive {sorted(overlap)[0]} is also a training drive")
+    if opts.frames < 8:
+        raise TrainError(f"--frames must be >= 8, got {opts.frames}")
+    torch.set_num_threads(max(1, opts.threads))
+    model, prov = build_model(cfg)
+    tokenizer = load_tokenizer(None, cfg)
+    weights_tag = (default_weights(cfg).backbone or "seeded").replace("/", "_")
+    cache = cache_dir(home(), cfg, weights_tag)
+    t0 = time.perf_counter()
+    use_onnx = cfg.name != "tiny"
+    train_s = load_samples(model, tokenizer, train_drives, cache, use_onnx, log, status)
+    held_s = load_samples(model, tokenizer, held_drives, cache, use_onnx, log, status)
+    t_features = time.perf_counter() - t0
+    max_answer = cfg.reasoning.max_new_tokens
+    eos = tokenizer.eos_id
+    data = Dataset(train_s, tokenizer, max_answer, eos)
+    held = Dataset(held_s, tokenizer, max_answer, eos)
+    log(f"samples: {len(data)} training, {len(held)} held-out; features {t_features:.0f} s")
+
+    t0 = time.perf_counter()
+    losses = fit(model, data, tokenizer.bos_id, eos, opts.fit,
+                 progress=lambda s, n, l: status(
+                     f"step {s}/{n}  loss {l['total']:.3f} (wp {l['waypoints']:.3f} m, "
+                     f"answer {l['answer']:.3f}, end {l['end']:.3f})"))
+    t_fit = time.perf_counter() - t0
+    log(f"fit: {len(losses)} steps in {t_fit:.0f} s, loss {losses[0]['total']:.3f} -> "
+        f"{np.mean([l['total'] for l in losses[-10:]]):.3f}")
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    plan = planning_metrics(model, held)
+    tf_idx = np.sort(rng.choice(len(held), min(len(held), 64), replace=False))
+    tf_acc = teacher_forced_accuracy(model, held, tokenizer.bos_id, tf_idx)
+    key = np.sort(rng.choice(len(held), min(len(held), opts.answers), replace=False))
+    answers = answer_metrics(model, held, tokenizer, key) if opts.answers > 0 else None
+    t_eval = time.perf_counter() - t0
+
+    meta = {"preset": cfg.name, "trained": ",".join(TRAINED_PARTS),
+            "seeded": ",".join(FROZEN_PARTS) + ",visual_encoder",
+            "data": " ".join(opts.sources) + f" ({opts.frames} frames each)",
+            "backbone": prov["backbone"], "steps": len(losses)}
+    save_checkpoint(model, Path(opts.out), meta)
+    report = {
+        "format": CHECKPOINT_FORMAT + "-report", "checkpoint": str(opts.out),
+        "preset": cfg.name, "sources": opts.sources, "holdout": opts.holdout,
+        "frames_per_drive": opts.frames, "samples": {"train": len(data), "holdout": len(held)},
+        "fit": asdict(opts.fit), "steps": len(losses),
+        "loss": {"first": losses[0], "last10_mean": {k: float(np.mean([l[k] for l in losses[-10:]]))
+                                                      for k in losses[0]}},
+        "heldout": {"planning": plan, "teacher_forced_token_accuracy": tf_acc,
+                    "teacher_forced_frames": int(len(tf_idx)), "answers": answers},
+        "weights": meta,
+        "seconds": {"features": t_features, "fit": t_fit, "eval": t_eval,
+                    "total": time.perf_counter() - t_all},
+    }
+    rep = report_path_for(Path(opts.out))
+    tmp = rep.with_name(rep.name + ".part")
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    os.replace(tmp, rep)
+    return TrainResult(Path(opts.out), rep, report, losses)

@@ -1,0 +1,90 @@
+"""`dsdrive-edge train` on the tiny preset: the loss falls, the checkpoint loads, errors."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from edge.cli import main
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One tiny training run through the real CLI (features cached in a module home)."""
+    import os
+    home = tmp_path_factory.mktemp("home")
+    out = tmp_path_factory.mktemp("out") / "heads.safetensors"
+    old = os.environ.get("DSDRIVE_EDGE_HOME")
+    os.environ["DSDRIVE_EDGE_HOME"] = str(home)
+    try:
+        rc = main(["train", "--preset", "tiny", "--source", "synthetic:0", "--holdout",
+                   "synthetic:1000", "--frames", "40", "--steps", "40", "--batch", "8", "--lr", "3e-3",
+                   "--answers", "2", "--out", str(out)])
+    finally:
+        if old is None:
+            os.environ.pop("DSDRIVE_EDGE_HOME", None)
+        else:
+            os.environ["DSDRIVE_EDGE_HOME"] = old
+    assert rc == 0
+    return out, home
+
+
+def test_train_tiny_loss_falls_and_reports(trained, capsys):
+    out, home = trained
+    report = json.loads(out.with_suffix(".json").read_text())
+    first, last = report["loss"]["first"], report["loss"]["last10_mean"]
+    assert last["total"] < 0.6 * first["total"]
+    assert last["waypoints"] < first["waypoints"]
+    plan = report["heldout"]["planning"]
+    assert plan["frames"] > 0 and plan["cv_ade_m"] > 0 and "fde_p99_m" in plan
+    assert 0.0 <= report["heldout"]["teacher_forced_token_accuracy"] <= 1.0
+    assert len(report["heldout"]["answers"]["examples"]) == 2
+    assert list((home / "training").iterdir())           # features cached for the next run
+
+
+def test_train_checkpoint_loads_through_quantize_weights(trained):
+    from edge.config import TINY
+    from edge.model.build import WeightSources, build_model
+    from edge.weights.safe import read_safetensors
+    out, _ = trained
+    state = read_safetensors(out)
+    assert {k.split(".")[0] for k in state} == {"waypoints_predictor", "end_predictor",
+                                                "reasoning_head"}
+    model, prov = build_model(TINY, WeightSources.parse([f"lmdrive={out}"]))
+    torch.testing.assert_close(model.waypoints_predictor[2].weight,
+                               state["waypoints_predictor.2.weight"])
+    assert prov["reasoning"].startswith("safetensors:heads.safetensors, trained on synthetic:0")
+    assert "Qformer" in prov["qformer_and_heads"] and "untrained" in prov["qformer_and_heads"]
+    seeded, _ = build_model(TINY)
+    assert not torch.equal(seeded.end_predictor[0].weight, model.end_predictor[0].weight)
+
+
+def test_train_rerun_overwrites_only_its_own_files(trained, tmp_path, capsys):
+    out, _ = trained
+    foreign = tmp_path / "mine.safetensors"
+    foreign.write_bytes(b"not ours")
+    assert main(["train", "--preset", "tiny", "--out", str(foreign)]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert foreign.read_bytes() == b"not ours"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--preset", "huge"], "unknown preset"),
+    (["--source", "synthetic:x"], "bad seeds"),
+    (["--source", "replay:/nonexistent/dir"], "not found"),
+    (["--source", "carla:1"], "bad source"),
+    (["--frames", "2"], "--frames must be >= 8"),
+    (["--source", "synthetic:1000"], "also a training drive"),
+])
+def test_train_usage_errors_are_one_line(tmp_path, capsys, argv, message):
+    rc = main(["train", "--preset", "tiny", "--out", str(tmp_path / "h.safetensors"), *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "h.safetensors").exists()
+
+
+def test_train_out_must_be_safetensors(tmp_path, capsys):
+    assert main(["train", "--preset", "tiny", "--out", str(tmp_path / "h.pth")]) == 2
+    assert ".safetensors" in capsys.readouterr().err
