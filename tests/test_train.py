@@ -88,3 +88,25 @@ def test_train_usage_errors_are_one_line(tmp_path, capsys, argv, message):
 def test_train_out_must_be_safetensors(tmp_path, capsys):
     assert main(["train", "--preset", "tiny", "--out", str(tmp_path / "h.pth")]) == 2
     assert ".safetensors" in capsys.readouterr().err
+
+
+def test_replay_drive_gives_the_synthetic_targets(tmp_path):
+    from edge.sources import SyntheticSource, write_replay
+    from edge.training.features import DriveSpec, read_drive
+    src = SyntheticSource(seed=2)
+    write_replay((src.frame_at(i) for i in range(60)), tmp_path)
+    _, want = read_drive(DriveSpec("synthetic", "2", 60))
+    frames, got = read_drive(DriveSpec("replay", str(tmp_path)))
+    assert len(frames) == 60
+    np.testing.assert_allclose(got[:35], want[:35], atol=1e-4)   # 35+: clamped to the end
+    np.testing.assert_allclose(got[-1], 0.0, atol=1e-6)           # the route end stays put
+
+
+def test_replay_without_poses_is_refused(tmp_path):
+    from edge.sources import SyntheticSource, write_replay
+    from edge.training.features import DriveSpec, TrainingDataError, read_drive
+    f = SyntheticSource(seed=2).frame_at(0)
+    f.truth = None
+    write_replay([f], tmp_path)
+    with pytest.raises(TrainingDataError, match="without a pose"):
+        read_drive(DriveSpec("replay", str(tmp_path)))
