@@ -110,3 +110,16 @@ def test_replay_without_poses_is_refused(tmp_path):
     write_replay([f], tmp_path)
     with pytest.raises(TrainingDataError, match="without a pose"):
         read_drive(DriveSpec("replay", str(tmp_path)))
+
+
+def test_fold_input_norm_is_exact():
+    from edge.model.dsdrive import mlp_head
+    from edge.training.fit import fold_input_norm, input_norm
+    torch.manual_seed(0)
+    head = mlp_head(16, 10)
+    x = (torch.randn(32, 16) * torch.linspace(0.1, 30, 16) + 5).numpy()
+    mean, std = input_norm(x)
+    xt = torch.from_numpy(x)
+    want = head((xt - mean) / std)
+    fold_input_norm(head, mean, std)
+    torch.testing.assert_close(head(xt), want, rtol=1e-4, atol=1e-4)

@@ -3,8 +3,9 @@
 loss = lambda1 * L1(waypoints) + lambda2 * CE(answer tokens) + lambda3 * CE(end), all
 teacher-forced. The backbone's token table is frozen and tied (answer embeddings and
 logits), so the answer CE runs over a candidate vocabulary: every token the teacher
-uses, EOS, and `negatives` tokens drawn afresh each step from the rest (a sampled
-softmax; the full 49152-way softmax costs ~50x more per token on CPU). The decoder's
+uses, EOS, each one's nearest tokens in the table (the hard negatives), and `negatives`
+tokens drawn afresh each step from the rest (a sampled softmax: the 49152-way logits
+cost about 4x the reasoning head itself per token, forward and backward). The decoder's
 repeat penalty (docs/design.md) is applied inside the training logits to the tokens the
 answer has already produced, so the head learns margins that survive it at inference.
 """
@@ -32,7 +33,8 @@ class FitOptions:
     lambda_wp: float = 1.0          # L1, m
     lambda_answer: float = 1.0      # CE, nats per token
     lambda_end: float = 0.2         # CE; LMDrive's weight
-    negatives: int = 1024
+    negatives: int = 1024           # random tokens per step, on top of the hard ones
+    hard_negatives: int = 16        # per teacher token: its nearest tokens by e_c . e_j
     time_budget_s: float | None = None   # stop early (after a step) when spent
     seed: int = 0
 
@@ -115,9 +117,12 @@ def seen_before(answer: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
 
 
 def losses(model: DSDrive, batch: Batch, cand: torch.Tensor, bos_id: int,
-           opts: FitOptions) -> dict[str, torch.Tensor]:
-    """The three losses (and their weighted sum under 'total') of one batch."""
-    wp, end_logits = model.heads(batch.hidden)
+           opts: FitOptions, norm: tuple[torch.Tensor, torch.Tensor] | None = None
+           ) -> dict[str, torch.Tensor]:
+    """The three losses (and their weighted sum under 'total') of one batch. norm: the
+    planning heads' input is standardised, (hidden - mean) / std, while fitting."""
+    hidden = batch.hidden if norm is None else (batch.hidden - norm[0]) / norm[1]
+    wp, end_logits = model.heads(hidden)
     l_wp = F.l1_loss(wp, batch.waypoints)
     l_end = F.cross_entropy(end_logits, batch.end)
     x, valid = answer_inputs(model, batch, bos_id)
@@ -132,6 +137,35 @@ def losses(model: DSDrive, batch: Batch, cand: torch.Tensor, bos_id: int,
     l_ans = F.cross_entropy(logits[valid], target[valid])
     total = opts.lambda_wp * l_wp + opts.lambda_answer * l_ans + opts.lambda_end * l_end
     return {"total": total, "waypoints": l_wp, "answer": l_ans, "end": l_end}
+
+
+def input_norm(hidden: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-feature mean and std [D] of the planning heads' input (std floored)."""
+    h = torch.from_numpy(hidden).double()
+    mean, std = h.mean(0), h.std(0)
+    return mean.float(), std.clamp(min=1e-3 * float(std.max()) + 1e-6).float()
+
+
+@torch.no_grad()
+def fold_input_norm(head: torch.nn.Sequential, mean: torch.Tensor, std: torch.Tensor) -> None:
+    """Linear(W, b) on (x - mean) / std == Linear(W / std, b - (W / std) mean) on x: the
+    standardisation moves into the first layer, the module keeps LMDrive's shape."""
+    lin = head[0]
+    w = lin.weight / std
+    lin.bias.sub_(w @ mean)
+    lin.weight.copy_(w)
+
+
+@torch.no_grad()
+def hard_negatives(table: torch.Tensor, vocab: torch.Tensor, k: int) -> torch.Tensor:
+    """The k tokens outside vocab with the largest e_c . e_j for each teacher token c: the
+    ones a hidden state pushed toward e_c scores highest, so the sampled softmax must see
+    them every step (the table is tied and frozen). -> [<= k * len(vocab)] ids."""
+    if k <= 0:
+        return vocab[:0]
+    scores = table[vocab] @ table.T                               # [K, V]
+    scores[:, vocab] = -float("inf")
+    return torch.unique(scores.topk(k, dim=1).indices.reshape(-1))
 
 
 def trainable_parameters(model: DSDrive) -> list[torch.nn.Parameter]:
@@ -152,33 +186,46 @@ def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: Fi
     gen = torch.Generator().manual_seed(opts.seed)
     params = trainable_parameters(model)
     optim = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: min(1.0, (s + 1) / opts.warmup)
-                                              * (0.1 + 0.9 * 0.5 * (1 + math.cos(
-                                                  math.pi * min(s, opts.steps) / opts.steps))))
+    total = [opts.steps]          # shrinks when a time budget cannot fit opts.steps
+
+    def lr_factor(s: int) -> float:      # linear warm-up, cosine to 0.1x over `total`
+        return (min(1.0, (s + 1) / opts.warmup)
+                * (0.1 + 0.45 * (1 + math.cos(math.pi * min(s, total[0]) / total[0]))))
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, lr_factor)
     vocab = torch.from_numpy(data.vocabulary())
     if eos_id is not None:
         vocab = torch.unique(torch.cat([vocab, torch.tensor([eos_id])]))
+    vocab = torch.cat([vocab, hard_negatives(model.llm_model.embed_tokens.weight.detach(),
+                                             vocab, opts.hard_negatives)])
     V = model.llm_model.embed_tokens.weight.shape[0]
     others = torch.ones(V, dtype=torch.bool)
     others[vocab] = False
     others = torch.nonzero(others)[:, 0]
+    norm = input_norm(data.hidden)
     history, t0 = [], time.perf_counter()
     model.train()
     batches = data.batches(rng, opts.batch)
-    for step in range(opts.steps):
+    step = 0
+    while step < total[0]:
         neg = others[torch.randperm(len(others), generator=gen)[:opts.negatives]]
         cand = torch.cat([vocab, neg])
-        out = losses(model, next(batches), cand, bos_id, opts)
+        out = losses(model, next(batches), cand, bos_id, opts, norm)
         optim.zero_grad(set_to_none=True)
         out["total"].backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         optim.step()
         sched.step()
         history.append({k: float(v.detach()) for k, v in out.items()})
-        progress(step + 1, opts.steps, history[-1])
-        if opts.time_budget_s is not None and time.perf_counter() - t0 > opts.time_budget_s:
+        step += 1
+        spent = time.perf_counter() - t0
+        if opts.time_budget_s is not None and step == 3:      # fit the schedule to the budget
+            total[0] = max(step, min(total[0], int(opts.time_budget_s / (spent / step))))
+        progress(step, total[0], history[-1])
+        if opts.time_budget_s is not None and spent > opts.time_budget_s:
             break
     model.eval()
+    for head in (model.waypoints_predictor, model.end_predictor):
+        fold_input_norm(head, *norm)
     for p in model.parameters():
         p.requires_grad_(False)
     return history
