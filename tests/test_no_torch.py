@@ -7,7 +7,7 @@ SCRIPT = r"""
 import sys
 import runtime.loop, runtime.bundle, runtime.stages, runtime.run_cli, runtime.memory
 import runtime.scheduler, runtime.kvcache
-import edge.sensors, edge.control, edge.sources
+import edge.sensors, edge.control, edge.sources, edge.drive, edge.teacher
 import dataclasses
 from edge.config import TINY, with_overrides
 from edge.sources import SyntheticSource
