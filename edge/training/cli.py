@@ -37,7 +37,9 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=16, help="samples per step (default: 16)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default: 1e-3)")
     p.add_argument("--minutes", type=float, default=None,
-                   help="stop fitting after this many minutes (checked after each step)")
+                   help="fitting time budget: the schedule shrinks to the steps that fit and "
+                        "fitting stops when spent (default: 10 for smol and larger, none "
+                        "for tiny)")
     p.add_argument("--answers", type=int, default=20,
                    help="held-out key frames whose answers are decoded (default: 20)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
@@ -104,12 +106,14 @@ def train_main(args) -> int:
     except (TrainingDataError, TrainError) as e:
         return _fail(str(e), 2)
     steps = args.steps or (300 if args.preset == "smol" else 120)
+    minutes = args.minutes if args.minutes is not None else (None if args.preset == "tiny"
+                                                             else 10.0)
     opts = TrainOptions(preset=args.preset, sources=sources, holdout=holdout,
                         out=Path(args.out), frames=args.frames, answers=args.answers,
                         threads=args.threads,
                         fit=FitOptions(steps=steps, batch=args.batch, lr=args.lr,
-                                       time_budget_s=None if args.minutes is None
-                                       else args.minutes * 60))
+                                       time_budget_s=None if minutes is None
+                                       else minutes * 60))
     bar = ProgressBar(sys.stderr)
     try:
         result = train(opts, log=bar.log, status=bar.status)
