@@ -19,7 +19,7 @@ def tiny_stages() -> SimpleNamespace:
     from edge.model.build import build_model
     from edge.model.dsdrive import pad_instruction
     from edge.sensors import preprocess
-    from edge.sources import SyntheticSource
+    from edge.sources import DEFAULT_INSTRUCTIONS, SyntheticSource
     from quantize.export import export_stage
     from quantize.pipeline import load_tokenizer
     from quantize.spec import STAGES, stage_specs
@@ -27,7 +27,8 @@ def tiny_stages() -> SimpleNamespace:
 
     model, _ = build_model(TINY)
     tok = load_tokenizer(None, TINY)
-    frame = SyntheticSource(seed=0).next_frame()
+    # the instruction text these tolerances were set on (the drive picks its own)
+    frame = SyntheticSource(seed=0, instructions=DEFAULT_INSTRUCTIONS).next_frame()
     sensors = preprocess(frame, np.random.default_rng(0))
     ids, mask = pad_instruction(tok.encode(frame.instruction), TINY.history.max_instruction_tokens)
     feeds = example_inputs(model, sensors, ids, mask, bos_id=tok.bos_id)
