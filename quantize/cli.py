@@ -97,7 +97,7 @@ def summary_table(result) -> str:
     emb = m["files"][m["embeddings"]["file"]]["bytes"]
     total = sum(f["bytes"] for f in m["files"].values())
     rows.append(f"{'embeddings':<12}{m['embeddings']['dtype']:<11}{emb / 2**20:>9.1f}"
-                f"{'':>13}  token table (memory-mapped)")
+                f"{'':>13}  token table (read into memory at run time)")
     rows.append(f"{'bundle':<23}{total / 2**20:>9.1f}{'':>13}  all files")
     return "\n".join(rows)
 

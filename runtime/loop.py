@@ -610,13 +610,11 @@ class Loop:
         return self._stop_why
 
     def memory_need(self, weight_bytes: int = 0) -> MemoryNeed:
-        """Weights (stage files) + both KV caches + the loop's buffers + token rows."""
-        r, h = self.cfg.reasoning, self.planner.hcfg
-        rows = h.max_instruction_tokens + h.max_notice_tokens + r.max_new_tokens + 1
-        row_bytes = self.cfg.backbone.dim * self.planner.embeddings.dtype.itemsize
+        """Weights (stage files) + both KV caches + the loop's buffers + the token table
+        (whole: runtime.bundle reads it into memory, no longer maps it)."""
         return estimate_need(weight_bytes, self.planner.cache.nbytes + self.reasoner.cache.nbytes,
                              self.planner.buffer_bytes + self.reasoner.buffer_bytes,
-                             rows * row_bytes)
+                             self.planner.embeddings.nbytes)
 
     # --- start --------------------------------------------------------------------------
 

@@ -2,8 +2,7 @@
 
 The need is stated before start: stage weights (their files' sizes; onnxruntime holds
 roughly that much once loaded), the two KV caches, the loop's preallocated buffers, and
-the token-table rows a history can touch (the table is memory-mapped, so only touched
-pages become resident). Arenas (activations) are not estimated: the warm-up at the
+the token table (read into memory the runtime owns, so all of it is resident). Arenas (activations) are not estimated: the warm-up at the
 largest shapes fills them, and the resident set measured after it is what is held
 against the profile's budget.
 """
@@ -37,7 +36,7 @@ class MemoryNeed:
 
     def describe(self) -> str:
         return (f"need ~{self.total_mb:.0f} MB: weights {self.weights_mb:.0f} + KV caches "
-                f"{self.kv_mb:.1f} + buffers {self.buffers_mb:.1f} + token rows "
+                f"{self.kv_mb:.1f} + buffers {self.buffers_mb:.1f} + token table "
                 f"{self.embeddings_mb:.1f} MB, plus onnxruntime arenas (measured at warm-up)")
 
 

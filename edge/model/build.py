@@ -71,12 +71,7 @@ def _load_partial_safetensors(model: DSDrive, src: str) -> str:
     for part in (*LMDRIVE_PARTS, "reasoning_head"):
         if part == "query_tokens":
             if part in state:
-                if tuple(state[part].shape) != tuple(model.query_tokens.shape):
-                    raise CheckpointError(f"{src}: key 'query_tokens' has shape "
-                                          f"{list(state[part].shape)}, the model needs "
-                                          f"{list(model.query_tokens.shape)}")
-                with torch.no_grad():
-                    model.query_tokens.copy_(state[part])
+                _load_query_tokens(model, state, src)
                 loaded.append(part)
         elif any(k.startswith(part + ".") for k in state):
             load_into(getattr(model, part), state, src, prefix=part + ".", strict=True)
@@ -91,6 +86,16 @@ def _load_partial_safetensors(model: DSDrive, src: str) -> str:
     trained = f"safetensors:{Path(src).name}" + (f", trained on {meta['data']}"
                                                   if meta.get("data") else "")
     return {p: trained for p in loaded} | {p: UNTRAINED for p in seeded}
+
+
+def _load_query_tokens(model: DSDrive, state: dict, src: str) -> None:
+    """model.query_tokens [1, 4, H] from state['query_tokens'], shape checked."""
+    if tuple(state["query_tokens"].shape) != tuple(model.query_tokens.shape):
+        raise CheckpointError(f"{src}: key 'query_tokens' has shape "
+                              f"{list(state['query_tokens'].shape)}, the model needs "
+                              f"{list(model.query_tokens.shape)}")
+    with torch.no_grad():
+        model.query_tokens.copy_(state["query_tokens"])
 
 
 def _describe(parts: dict[str, str]) -> str:
@@ -109,12 +114,7 @@ def _load_lmdrive(model: DSDrive, src: str) -> str | dict[str, str]:
         if part == "query_tokens":
             if part not in state:
                 raise CheckpointError(f"{src}: missing key 'query_tokens'")
-            if tuple(state[part].shape) != tuple(model.query_tokens.shape):
-                raise CheckpointError(f"{src}: key 'query_tokens' has shape "
-                                      f"{list(state[part].shape)}, the model needs "
-                                      f"{list(model.query_tokens.shape)}")
-            with torch.no_grad():
-                model.query_tokens.copy_(state[part])
+            _load_query_tokens(model, state, src)
         else:
             load_into(getattr(model, part), state, src, prefix=part + ".", strict=True)
     return f"lmdrive:{Path(src).name}"
