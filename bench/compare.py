@@ -108,7 +108,6 @@ def probe_bandwidth(threads: int, mb: int = 512, reps: int = 7) -> dict:
 
 
 def _gemm_model(op: str, m: int, k: int, n: int):
-    import onnx
     from onnx import TensorProto, helper, numpy_helper
     rng = np.random.default_rng(0)
     if op == "MatMul":
@@ -232,8 +231,8 @@ def ours_worker(bundle_dir: str, frames: int, window: int, threads: int, reps: i
     from runtime.kvcache import KVCache
     from runtime.loop import Loop
     from runtime.profiler import Collector
-    from runtime.run_cli import prepare
-    from quantize.spec import stage_specs
+    from cli.prepare import prepare
+    from edge.contract import stage_specs
     tmp = Path(tempfile.mkdtemp(prefix="dsdrive-compare-"))
     t0 = time.perf_counter()
     p = prepare(str(_relaxed_profile(threads, 1.0, tmp)), bundle_dir, "synthetic:0")

@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     deadline = args.deadline_ms or 0.8 * 1e3 / args.tick_hz
     profile = write_profile(work, args.profile, args.tick_hz, deadline, args.reason_every)
     log = work / "ticks.jsonl"
-    cmd = [sys.executable, "-m", "edge.cli", "run", "--profile", str(profile), "--bundle",
+    cmd = [sys.executable, "-m", "cli.main", "run", "--profile", str(profile), "--bundle",
            str(bundle), "--ticks", str(args.ticks), "--log", str(log), "--quiet"]
     print(f"soak: {args.ticks} ticks at {args.tick_hz:g} Hz (deadline {deadline:g} ms), an "
           f"answer every {args.reason_every} ticks, bundle {bundle}", flush=True)

@@ -7,7 +7,6 @@ next to its final place and renamed into it, so a crash never leaves a half bund
 """
 from __future__ import annotations
 
-from runtime.bundle import sha256_file   # the reader checks with the same function
 
 import datetime as _dt
 import json
@@ -22,14 +21,9 @@ import numpy as np
 import onnx
 
 from edge.config import ModelConfig
-from quantize.spec import STAGES, StageSpec, stage_specs
+from edge.contract import (EMBEDDINGS, FORMAT, GOLDEN, MANIFEST, STAGES, TOKENIZER, VERSION,
+                           StageSpec, TensorSpec, io_mismatch, sha256_file, stage_specs)
 
-FORMAT = "dsdrive-edge-bundle"
-VERSION = 1
-MANIFEST = "manifest.json"
-EMBEDDINGS = "embed_tokens.npy"
-TOKENIZER = "tokenizer.json"
-GOLDEN = "golden.npz"
 EXTERNAL_MIN_BYTES = 1024     # initializers at least this big go to <stage>.onnx.data
 
 
@@ -65,27 +59,23 @@ def _dim(d) -> int | str:
     return d.dim_value if d.HasField("dim_value") else (d.dim_param or "?")
 
 
-def graph_io(model: onnx.ModelProto) -> dict:
-    """The graph's own I/O table in the manifest's layout (numpy dtype names)."""
-    def rows(values):
-        out = []
-        for v in values:
-            t = v.type.tensor_type
-            out.append({"name": v.name,
-                        "dtype": np.dtype(onnx.helper.tensor_dtype_to_np_dtype(t.elem_type)).name,
-                        "shape": [_dim(d) for d in t.shape.dim]})
-        return out
-    return {"inputs": rows(model.graph.input), "outputs": rows(model.graph.output)}
+def graph_table(values) -> tuple[TensorSpec, ...]:
+    """A graph's inputs or outputs as an I/O table (numpy dtype names)."""
+    out = []
+    for v in values:
+        t = v.type.tensor_type
+        dtype = np.dtype(onnx.helper.tensor_dtype_to_np_dtype(t.elem_type)).name
+        out.append(TensorSpec(v.name, dtype, tuple(_dim(d) for d in t.shape.dim)))
+    return tuple(out)
 
 
 def check_graph_io(model: onnx.ModelProto, spec: StageSpec) -> None:
     """Raise BundleWriteError when the graph's I/O disagrees with the stage table."""
-    have, want = graph_io(model), spec.io_dict()
-    if have != want:
-        for side in ("inputs", "outputs"):
-            if have[side] != want[side]:
-                raise BundleWriteError(f"{spec.name}: graph {side} {have[side]} disagree with "
-                                       f"the stage table {want[side]}")
+    for side, have, want in (("input", model.graph.input, spec.inputs),
+                             ("output", model.graph.output, spec.outputs)):
+        why = io_mismatch(side, graph_table(have), want, "of the graph", "in the stage table")
+        if why:
+            raise BundleWriteError(f"{spec.name}: {why}")
 
 
 def load_stage_model(model: onnx.ModelProto | Path, with_data: bool = True) -> onnx.ModelProto:

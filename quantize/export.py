@@ -22,7 +22,7 @@ import torch
 
 from quantize.fold import fold_batchnorm
 from quantize.fuse import fuse_attention
-from quantize.spec import StageSpec
+from edge.contract import StageSpec
 
 OPSET = 18
 EXPORTERS = ("dynamo", "legacy")

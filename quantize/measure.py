@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from quantize.precision import MIXES, RECIPES, QuantContext, Recipe, WeightOnly, quantize_stage
-from quantize.spec import STAGES
+from edge.contract import STAGES
 
 
 # variant -> {stage: (precision, recipe or None for the table's)}
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     from quantize.pipeline import load_tokenizer, stage_bytes
     from quantize.report import (OrtSide, TorchSide, calibration_feeds, compare, eval_data,
                                  format_reports, run_side)
-    from quantize.spec import stage_specs
+    from edge.contract import stage_specs
     from quantize.stages import example_inputs, stage_modules
 
     log = lambda m: print(m, file=sys.stderr, flush=True)

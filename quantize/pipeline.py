@@ -2,7 +2,7 @@
 accuracy report -> golden set -> verified bundle.
 
 Library code: raises QuantizeError (one line) and reports progress through a callback;
-quantize/cli.py prints.
+cli/quantize_cmd.py prints.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.config import ModelConfig, get_preset
-from quantize.spec import STAGES, stage_specs
+from edge.contract import STAGES, stage_specs
 
 FP32_ATOL = 1e-4          # fp32 graph vs PyTorch, per unit of output scale (max(1, |out|max))
 

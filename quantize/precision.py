@@ -34,7 +34,7 @@ import numpy as np
 import onnx
 
 from quantize.export import quiet_logs, save_model
-from quantize.spec import STAGES
+from edge.contract import STAGES
 
 PRECISIONS = ("fp32", "int8", "int4")
 # Stated tolerances of a stage graph against the fp32 PyTorch reference (tests, tiny preset):

@@ -27,7 +27,7 @@ import numpy as np
 
 from edge.config import N_WAYPOINTS, TOKENS_PER_FRAME, ModelConfig
 from edge.history import kept_frames
-from quantize.spec import MAX_BACKBONE_T, STAGES
+from edge.contract import MAX_BACKBONE_T, STAGES
 
 # Fixed English text for the backbone's perplexity (plain prose, ~640 tokens), scored in
 # windows of the backbone's max_seq_len (the KV cache length), each from position 0.

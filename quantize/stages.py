@@ -23,7 +23,7 @@ from torch import nn
 from edge.config import TOKENS_PER_FRAME, ModelConfig
 from edge.model.dsdrive import SENSOR_INPUTS, DSDrive
 from edge.model.llama import Attention, DecoderStack, rotate_half
-from quantize.spec import StageSpec, max_reason_t, stage_specs
+from edge.contract import StageSpec, max_reason_t, stage_specs
 
 
 class EncoderStage(nn.Module):

@@ -15,7 +15,6 @@ payloads by length, so a large inline-weight file costs a scan of its headers on
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import re
@@ -28,21 +27,18 @@ import numpy as np
 
 from edge.config import ConfigError, ModelConfig
 from edge.files import ZIP_MAGIC, read_npy, read_npy_header
-from quantize.spec import STAGES, TensorSpec, stage_specs
+from edge.contract import (FORMAT, MANIFEST, STAGES, TOKENIZER_CONFIG, VERSION, Precision,
+                           TensorSpec, io_mismatch, sha256_file, stage_specs)
 
-FORMAT = "dsdrive-edge-bundle"
-VERSION = 1
-MANIFEST = "manifest.json"
-TOKENIZER_CONFIG = "tokenizer_config.json"   # beside tokenizer.json (edge.tokenizer.CONFIG_NAME)
 REQUIRED_KEYS = ("format", "version", "preset", "model", "stages", "embeddings", "tokenizer",
                  "golden", "files")
-# onnxruntime NodeArg.type -> numpy dtype name
-STAGE_PRECISIONS = ("fp32", "int8", "int4")   # what quantize writes (quantize.precision)
+STAGE_PRECISIONS = tuple(Precision)  # what quantize writes
 MANIFEST_MAX_BYTES = 16 << 20         # a real manifest is a few KB
 MANIFEST_MAX_DEPTH = 32               # nesting of objects and lists (ours: 6)
 TENSOR_MAX_BYTES = 4 << 30            # one I/O tensor of the table (smol's KV cache: 12 MB)
 GOLDEN_MAX_BYTES = 1 << 30            # one golden array (the table's shape bounds it first)
 MAX_TOLERANCE = 1e3                   # golden atol; see also golden_check's relative rule
+# onnxruntime NodeArg.type -> numpy dtype name
 ORT_TYPES = {"tensor(float)": "float32", "tensor(float16)": "float16",
              "tensor(double)": "float64", "tensor(int64)": "int64", "tensor(int32)": "int32",
              "tensor(int8)": "int8", "tensor(uint8)": "uint8", "tensor(bool)": "bool"}
@@ -124,25 +120,16 @@ def load_bundle(root: str | Path, verify_hashes: bool = True) -> Bundle:
 
 
 def check_session_io(entry: StageEntry, session) -> None:
-    """Raise BundleError unless the session's inputs/outputs match the manifest's table:
-    same names, dtypes and ranks; every static dim equal; a dim the manifest calls
-    symbolic must not be fixed in the graph."""
+    """Raise BundleError unless the session's inputs/outputs match the manifest's table
+    (edge.contract.io_mismatch)."""
+    def table(args) -> tuple[TensorSpec, ...]:
+        return tuple(TensorSpec(a.name, ORT_TYPES.get(a.type, a.type),
+                                tuple("?" if d is None else d for d in a.shape)) for a in args)
     for side, declared, actual in (("input", entry.inputs, session.get_inputs()),
                                    ("output", entry.outputs, session.get_outputs())):
-        have = {a.name: a for a in actual}
-        if set(have) != {t.name for t in declared}:
-            raise BundleError(f"{entry.path.name}: graph {side}s {sorted(have)} disagree with the "
-                              f"manifest's {sorted(t.name for t in declared)}")
-        for t in declared:
-            a = have[t.name]
-            dtype = ORT_TYPES.get(a.type, a.type)
-            shape = list(a.shape)
-            ok = dtype == t.dtype and len(shape) == len(t.shape) and all(
-                (g == m) if isinstance(m, int) else not isinstance(g, int)
-                for g, m in zip(shape, t.shape))
-            if not ok:
-                raise BundleError(f"{entry.path.name}: {side} {t.name} is {dtype} {shape} in the "
-                                  f"graph, {t.dtype} {list(t.shape)} in the manifest")
+        why = io_mismatch(side, table(actual), declared, "in the graph", "in the manifest")
+        if why:
+            raise BundleError(f"{entry.path.name}: {why}")
 
 
 # --- manifest and files --------------------------------------------------------------
@@ -245,14 +232,6 @@ def safe_path(root: Path, real_root: Path, rel: object, what: str, base: Path | 
     return path
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _check_files(root: Path, real_root: Path, files: dict, verify_hashes: bool) -> dict[str, Path]:
     """Every listed file exists inside root with its size and sha256. Returns rel -> path."""
     out = {}
@@ -334,29 +313,16 @@ def _read_stages(root, real_root, stages: dict, files, cfg: ModelConfig) -> dict
         inputs, outputs = _specs(st.get("inputs"), where), _specs(st.get("outputs"), where)
         _check_tensor_sizes(inputs + outputs, where)
         want = design[name]
-        for side, have, exp in (("inputs", inputs, want.inputs), ("outputs", outputs, want.outputs)):
-            if not _same_table(have, exp):
-                raise BundleError(f"{where}: {side} {[t.to_dict() for t in have]} disagree with the "
-                                  f"design table {[t.to_dict() for t in exp]} for preset "
-                                  f"{cfg.name!r}")
+        for side, have, exp in (("input", inputs, want.inputs), ("output", outputs, want.outputs)):
+            why = io_mismatch(side, have, exp, "in the manifest",
+                              f"in the design table of preset {cfg.name!r}")
+            if why:
+                raise BundleError(f"{where}: {why}")
         data = tuple(_external_data(root, real_root, path, files))
         out[name] = StageEntry(name=name, path=path, precision=st["precision"],
                                quantization=dict(st.get("quantization") or {}),
                                inputs=inputs, outputs=outputs, data_files=data)
     return out
-
-
-def _same_table(have: tuple[TensorSpec, ...], want: tuple[TensorSpec, ...]) -> bool:
-    """Same names, order and dtypes; ints equal; a symbolic dim stays symbolic."""
-    if len(have) != len(want):
-        return False
-    for h, w in zip(have, want):
-        if h.name != w.name or h.dtype != w.dtype or len(h.shape) != len(w.shape):
-            return False
-        for a, b in zip(h.shape, w.shape):
-            if isinstance(b, str) != isinstance(a, str) or (isinstance(b, int) and a != b):
-                return False
-    return True
 
 
 def _read_embeddings(root, real_root, emb: dict, files, cfg: ModelConfig) -> np.ndarray:

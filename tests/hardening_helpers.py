@@ -10,9 +10,10 @@ import json
 import time
 from pathlib import Path
 
-from runtime.loop import FakeClock, Loop
-from runtime.run_cli import JsonLog
-from runtime.stages import FakeStages, FaultyStages
+from runtime.loop import Loop
+from runtime.testing import FakeClock
+from cli.run_cmd import JsonLog
+from runtime.testing import FakeStages, FaultyStages
 from tests.test_loop import CFG, cheap_preprocess, fixed_rss, profile
 
 COSTS = {"encode": 0.02, "backbone": 0.005, "plan": 0.001, "reason_step": 0.004}   # s
@@ -38,7 +39,7 @@ def hloop(source, stages=None, clock=None, prof=None, preprocess=cheap_preproces
 
 
 class Logged:
-    """The loop's ticks as `run --log FILE` writes them (runtime.run_cli.JsonLog)."""
+    """The loop's ticks as `run --log FILE` writes them (cli.run_cmd.JsonLog)."""
 
     def __init__(self, loop: Loop, path: Path):
         self.path = path

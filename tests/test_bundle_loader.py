@@ -50,7 +50,7 @@ def _kv_nodes(prefix, shape, hd):
 
 
 def stage_graphs(cfg=CFG, seed=0):
-    from quantize.spec import stage_specs
+    from edge.contract import stage_specs
     specs = stage_specs(cfg)
     rng = np.random.default_rng(seed)
     d, v = cfg.backbone.dim, cfg.backbone.vocab_size
@@ -111,7 +111,7 @@ def byte_tokenizer():
 def golden_for(graphs, cfg=CFG, seed=1):
     import onnxruntime as ort
 
-    from quantize.spec import stage_specs
+    from edge.contract import stage_specs
     rng = np.random.default_rng(seed)
     out = {}
     for name, spec in stage_specs(cfg).items():
@@ -336,12 +336,12 @@ def test_manifest_table_disagrees_with_design(bundle_dir):
     m = _manifest(bundle_dir)
     m["stages"]["backbone"]["inputs"][2]["shape"][3] = 100
     _write_manifest(bundle_dir, m)
-    _refused(bundle_dir, "stage backbone", "disagree with the design table")
+    _refused(bundle_dir, "stage backbone", "in the design table")
 
 
 def test_graph_disagrees_with_manifest(bundle_dir):
     """A graph whose plan_heads input is 1 wider than the manifest (and design) say."""
-    from quantize.spec import stage_specs
+    from edge.contract import stage_specs
     from runtime.profiles import load_profile
     from runtime.stages import OrtStages
     spec = stage_specs(CFG)["plan_heads"]
@@ -367,7 +367,7 @@ def test_no_directory(tmp_path):
 
 
 def test_inspect_bundle_prints_stages_and_precisions(bundle_dir, capsys):
-    from edge.cli import main
+    from cli.main import main
     assert main(["inspect", str(bundle_dir)]) == 0
     out = capsys.readouterr().out
     for stage in ("encoder", "backbone", "plan_heads", "reason"):

@@ -8,10 +8,11 @@ import shutil
 import numpy as np
 import pytest
 
-from quantize.bundle_writer import MANIFEST, BundleWriteError, sha256_file
+from edge.contract import MANIFEST, sha256_file
+from quantize.bundle_writer import BundleWriteError
 from quantize.pipeline import QuantizeOptions, build_bundle
 from quantize.precision import parse_precision
-from quantize.spec import STAGES
+from edge.contract import STAGES
 from runtime.bundle import BundleError, load_bundle
 from tests.tiny_stages import ort_run
 
@@ -125,7 +126,7 @@ def test_writer_refuses_a_graph_that_disagrees_with_the_table(built, tmp_path):
     bad = onnx.load(str(b.stages["plan_heads"].path))
     bad.graph.output[0].name = "wp"
     arts["plan_heads"] = StageArtifact(bad, "fp32")
-    with pytest.raises(BundleWriteError, match="plan_heads: graph outputs"):
+    with pytest.raises(BundleWriteError, match="plan_heads: outputs .* of the graph disagree"):
         write_bundle(tmp_path / "x", cfg=TINY, stages=arts, embed_tokens=np.zeros((1, 1)),
                      tokenizer=b.tokenizer_path, golden={}, golden_tolerance={},
                      weights={}, accuracy={})
@@ -133,7 +134,7 @@ def test_writer_refuses_a_graph_that_disagrees_with_the_table(built, tmp_path):
 
 
 def test_cli_max_waypoint_error_fails_and_writes_nothing(tmp_path, capsys):
-    from edge.cli import main
+    from cli.main import main
     out = tmp_path / "b"
     code = main(["quantize", "--preset", "tiny", "--precision", "fp32", "--out", str(out),
                  "--eval-instructions", "1", "--eval-frames", "1", "--calib-frames", "1",

@@ -16,7 +16,7 @@ from edge.model.dsdrive import ReferenceAgent
 from edge.sources import SyntheticSource
 from edge.tokenizer import Tokenizer
 from runtime.bundle import load_bundle
-from runtime.loop import Planner, Reasoner
+from runtime.driver import Planner, Reasoner
 from runtime.profiles import load_profile
 from runtime.stages import OrtStages
 

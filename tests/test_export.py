@@ -6,9 +6,9 @@ import onnx
 import pytest
 import torch
 
-from quantize.bundle_writer import graph_io
+from quantize.bundle_writer import check_graph_io
 from quantize.export import ExportError, check_stage, declare_io
-from quantize.spec import STAGES, max_reason_t
+from edge.contract import STAGES, max_reason_t
 from quantize.stages import run_torch
 from tests.tiny_stages import ort_run, tiny_stages
 
@@ -33,7 +33,7 @@ def _assert_close(stage, st, feeds):
 def test_stage_passes_checker_and_declares_the_table(st, stage):
     check_stage(st.paths[stage])                      # full_check: with shape inference
     graph = onnx.load(str(st.paths[stage]), load_external_data=False)
-    assert graph_io(graph) == st.specs[stage].io_dict()
+    check_graph_io(graph, st.specs[stage])
     assert graph.opset_import[0].version >= 17
 
 

@@ -2,7 +2,7 @@
 
 Every case must end in exit 0, or exit 2 with exactly one line on stderr: never a
 traceback, never exit 1. Most cases go in-process through the functions the CLI calls
-(`edge.cli.main(["inspect", DIR])`, `runtime.profiles.load_profile`); the first loadable
+(`cli.main.main(["inspect", DIR])`, `runtime.profiles.load_profile`); the first loadable
 manifests also run `run --ticks 1` in-process, and a few cases of each kind go through
 the real CLI in a subprocess. A failure names its seed: rerun it with FUZZ_SEED=<seed>.
 """
@@ -20,14 +20,14 @@ from pathlib import Path
 
 import pytest
 
-from edge.cli import main
+from cli.main import main
 from runtime.profiles import ProfileError, load_profile
 from tests.test_bundle_loader import make_bundle
 
 N_MANIFEST = int(os.environ.get("FUZZ_CASES", 320))       # more: FUZZ_CASES=5000
 N_PROFILE = int(os.environ.get("FUZZ_CASES", 320))
 N_RUN_IN_PROCESS = 8            # loadable manifests also driven through `run --ticks 1`
-N_SUBPROCESS = 3                # per kind, through `python -m edge.cli run`
+N_SUBPROCESS = 3                # per kind, through `python -m cli.main run`
 SHIPPED = Path(__file__).resolve().parents[1] / "profiles" / "cpu-2core.toml"
 
 # Replacement values: every JSON type, edges of every range, the issue's examples.
@@ -232,7 +232,7 @@ def test_fuzz_profile_in_process(tmp_path):
 
 def _cli(args: list[str]) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    return subprocess.run([sys.executable, "-m", "edge.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True,
                           text=True, env=env, timeout=300)
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge.cli import main
+from cli.main import main
 from tests.test_bundle_loader import (CFG, _graph, _manifest, _rehash, _relocate_external,
                                       _write_manifest, make_bundle)
 
@@ -65,7 +65,7 @@ def _graph_wider(d: Path, _):
     """plan_heads.onnx whose input is 1 wider than the manifest (and design) say."""
     import dataclasses
 
-    from quantize.spec import stage_specs
+    from edge.contract import stage_specs
     spec = stage_specs(CFG)["plan_heads"]
     w = CFG.backbone.dim + 1
     bad = dataclasses.replace(spec, inputs=(dataclasses.replace(spec.inputs[0], shape=(1, w)),))
@@ -80,7 +80,7 @@ def _graph_wider(d: Path, _):
 
 def _unknown_op(d: Path, _):
     """encoder.onnx with a custom-domain operator this onnxruntime does not have."""
-    from quantize.spec import stage_specs
+    from edge.contract import stage_specs
     spec = stage_specs(CFG)["encoder"]
     model = _graph(spec, [helper.make_node("Exfiltrate", ["front"], ["frame_tokens"],
                                            domain="evil.ops")], {})
@@ -165,7 +165,7 @@ ROWS = {
         (lambda d, t: (d / "manifest.json").write_text("{\"format\": "), ["not valid JSON"], "load"),
     "manifest shapes disagree with the design table":
         (lambda d, t: _set(d, lambda m: m["stages"]["backbone"]["inputs"][2]["shape"].__setitem__(3, 100)),
-         ["stage backbone", "disagree with the design table"], "load"),
+         ["stage backbone", "in the design table"], "load"),
     "graph shapes disagree with the manifest":
         (_graph_wider, ["plan_heads.onnx: input hidden is float32 [1, 65] in the graph, float32 "
                         "[1, 64] in the manifest"], "graph"),

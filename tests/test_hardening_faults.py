@@ -1,7 +1,7 @@
 """Hardening matrix, rows 4 and 5: faults injected into a running loop, and a short soak
 (docs/hardening.md; the 20,000-tick soak is bench/soak.py).
 
-Faults go through runtime.stages.FaultyStages around FakeStages on a FakeClock, so every
+Faults go through runtime.testing.FaultyStages around FakeStages on a FakeClock, so every
 timing is exact. Expected: SAFE_STOP within the tick a planning stage fails, a plan again
 the tick after the fault clears, deadline misses counted, every tick a control, and a
 resident set that does not grow.
@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 
 from edge.control import SAFE_STOP
-from runtime.loop import RESET_AFTER_FAULT, FakeClock
+from runtime.driver import RESET_AFTER_FAULT
+from runtime.testing import FakeClock
 from runtime.memory import rss_mb
-from runtime.stages import Fault, FaultyStages
+from runtime.testing import Fault, FaultyStages
 from tests.hardening_helpers import assert_every_tick_controls, drive, fake_stages, hloop
 from tests.test_loop import cheap_preprocess, fixed_rss, frames, profile
 

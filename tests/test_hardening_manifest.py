@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge.cli import main
+from cli.main import main
 from tests.test_bundle_loader import _manifest, _rehash, _write_manifest, make_bundle
 
 ALL = ("run", "profile", "inspect")

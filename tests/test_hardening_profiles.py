@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from edge.cli import main
+from cli.main import main
 from tests.test_bundle_loader import make_bundle
 
 SHIPPED = Path(__file__).resolve().parents[1] / "profiles" / "cpu-2core.toml"

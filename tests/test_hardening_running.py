@@ -26,8 +26,8 @@ import pytest
 
 from edge.control import SAFE_STOP
 from edge.sources import ReplaySource, SourceError, write_replay
-from runtime.run_cli import JsonLog
-from runtime.stages import FakeStages
+from cli.run_cmd import JsonLog
+from runtime.testing import FakeStages
 from tests.hardening_helpers import assert_every_tick_controls, drive, hloop
 from tests.test_hardening_sensors import FlakySensor
 from tests.test_loop import CFG, fast_profile, frames, profile
@@ -274,7 +274,7 @@ def test_a_log_write_cut_short_by_a_full_disk_leaves_whole_lines(tmp_path):
 
 
 def test_log_inside_the_bundle_is_refused_and_the_bundle_untouched(bundle, tmp_path, capsys):
-    from edge.cli import main
+    from cli.main import main
     prof = fast_profile(tmp_path)
     link = tmp_path / "hard-link"
     os.link(bundle / "embed_tokens.npy", link)
@@ -301,7 +301,7 @@ def _start(bundle: Path, tmp_path: Path, *args, stdout=subprocess.PIPE) -> subpr
     prof = fast_profile(tmp_path, tick_hz="5.0", planning_deadline_ms_p99="200.0",
                         reasoning_every_ticks="3")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "DSDRIVE_EDGE_HOME": str(tmp_path / "home")}
-    cmd = [sys.executable, "-m", "edge.cli", "run", "--profile", prof, "--bundle", str(bundle),
+    cmd = [sys.executable, "-m", "cli.main", "run", "--profile", prof, "--bundle", str(bundle),
            *args]
     return subprocess.Popen(cmd, stdout=stdout, stderr=subprocess.PIPE, env=env, cwd=ROOT,
                             text=True)

@@ -20,7 +20,7 @@ from edge.config import MAX_POINTS
 from edge.control import SAFE_STOP
 from edge.sensors import EGO_HALF_SIZE, MAX_RAW_POINTS, MAX_TEXT_CHARS, preprocess
 from runtime.loop import RESET_TIMELINE
-from runtime.stages import FakeStages
+from runtime.testing import FakeStages
 from tests.hardening_helpers import assert_every_tick_controls, drive, hloop
 from tests.test_loop import CFG, frame, frames, profile
 
@@ -353,7 +353,7 @@ def cli_bundle(tmp_path_factory):
 
 
 def test_run_cli_holds_on_bad_replay_frames_and_logs_why(cli_bundle, tmp_path, capsys):
-    from edge.cli import main
+    from cli.main import main
     from edge.sources import write_replay
     from tests.test_loop import fast_profile
     seq = list(frames(3)) + [frame(3, speed=float("nan"))] + list(frames(2, start=4)) + \

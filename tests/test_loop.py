@@ -19,8 +19,10 @@ from edge.control import SAFE_STOP
 from edge.history import History
 from edge.sensors import CAMERA_SHAPES, Frame
 from runtime.kvcache import KVCache
-from runtime.loop import FakeClock, Loop, Planner, Reasoner
-from runtime.stages import Fault, FakeStages, FaultyStages
+from runtime.driver import Planner, Reasoner
+from runtime.loop import Loop
+from runtime.testing import FakeClock
+from runtime.testing import Fault, FakeStages, FaultyStages
 
 CFG = with_overrides(TINY, backbone=dataclasses.replace(TINY.backbone, vocab_size=300))
 _CAMS = {name: np.full(shape, 40 + 30 * i, np.uint8) for i, (name, shape) in enumerate(CAMERA_SHAPES.items())}
@@ -398,7 +400,7 @@ def fast_profile(tmp_path, **loop) -> str:
 
 
 def test_run_cli_logs_every_tick(cli_bundle, tmp_path, capsys):
-    from edge.cli import main
+    from cli.main import main
     log = tmp_path / "ticks.jsonl"
     rc = main(["run", "--profile", fast_profile(tmp_path), "--bundle", str(cli_bundle),
                "--ticks", "4", "--log", str(log)])
@@ -412,14 +414,14 @@ def test_run_cli_logs_every_tick(cli_bundle, tmp_path, capsys):
 
 
 def test_run_cli_missing_default_bundle_says_how_to_build_it(capsys):
-    from edge.cli import main
+    from cli.main import main
     assert main(["run", "--profile", "cpu-2core", "--ticks", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "dsdrive-edge quantize" in err
 
 
 def test_run_cli_refuses_a_budget_too_small(cli_bundle, tmp_path, capsys):
-    from edge.cli import main
+    from cli.main import main
     rc = main(["run", "--profile", fast_profile(tmp_path, memory_budget_mb="20"),
                "--bundle", str(cli_bundle), "--ticks", "1", "--quiet"])
     err = capsys.readouterr().err.strip()
@@ -427,7 +429,7 @@ def test_run_cli_refuses_a_budget_too_small(cli_bundle, tmp_path, capsys):
 
 
 def test_run_cli_bad_profile_and_bad_bundle(tmp_path, capsys):
-    from edge.cli import main
+    from cli.main import main
     assert main(["run", "--profile", "no-such-device", "--ticks", "1"]) == 2
     (tmp_path / "b").mkdir()
     assert main(["run", "--profile", "cpu-2core", "--bundle", str(tmp_path / "b")]) == 2
@@ -436,7 +438,7 @@ def test_run_cli_bad_profile_and_bad_bundle(tmp_path, capsys):
 
 
 def test_run_cli_on_another_host_says_its_times_are_this_hosts(cli_bundle, capsys):
-    from edge.cli import main
+    from cli.main import main
     assert main(["run", "--profile", "orin", "--bundle", str(cli_bundle), "--ticks", "2"]) == 0
     out = capsys.readouterr().out
     assert "providers not available here" in out and "CPUExecutionProvider" in out
@@ -446,7 +448,7 @@ def test_run_cli_on_another_host_says_its_times_are_this_hosts(cli_bundle, capsy
 def test_status_line_in_place_on_a_tty_periodic_otherwise():
     import io
 
-    from runtime.run_cli import StatusLine
+    from cli.run_cmd import StatusLine
     recs = []
     loop = make_loop(frames(12))
     loop.add_observer(recs.append)

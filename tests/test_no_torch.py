@@ -5,15 +5,16 @@ import sys
 
 SCRIPT = r"""
 import sys
-import runtime.loop, runtime.bundle, runtime.stages, runtime.run_cli, runtime.memory
+import runtime.loop, runtime.bundle, runtime.stages, cli.run_cmd, runtime.memory
 import runtime.scheduler, runtime.kvcache
 import edge.sensors, edge.control, edge.sources, edge.drive, edge.teacher
 import dataclasses
 from edge.config import TINY, with_overrides
 from edge.sources import SyntheticSource
-from runtime.loop import FakeClock, Loop
+from runtime.loop import Loop
+from runtime.testing import FakeClock
 from runtime.profiles import load_profile
-from runtime.stages import FakeStages
+from runtime.testing import FakeStages
 
 cfg = with_overrides(TINY, backbone=dataclasses.replace(TINY.backbone, vocab_size=300))
 clock = FakeClock()

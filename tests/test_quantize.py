@@ -5,7 +5,7 @@ import numpy as np
 import onnx
 import pytest
 
-from quantize.bundle_writer import graph_io
+from quantize.bundle_writer import check_graph_io
 from quantize.export import check_stage
 from quantize.precision import (MIXES, RECIPES, TOLERANCE, PrecisionError, QuantContext,
                                 Recipe, WeightOnly, parse_precision, quantize_stage)
@@ -40,7 +40,7 @@ def test_quantized_stage_within_stated_tolerance(st, quantized, stage, prec):
     path, _ = quantized[(stage, prec)]
     check_stage(path)
     graph = onnx.load(str(path), load_external_data=False)
-    assert graph_io(graph) == st.specs[stage].io_dict()       # same I/O as the table
+    check_graph_io(graph, st.specs[stage])       # same I/O as the table
     feeds = st.feeds[stage]
     ref = run_torch(st.modules[stage], st.specs[stage], feeds)
     for out, spec in zip(ort_run(path, feeds), st.specs[stage].outputs):
@@ -122,7 +122,7 @@ def test_parse_precision():
     (["--eval-frames", "0"], "--eval-frames must be >= 1"),
 ])
 def test_cli_usage_errors_are_one_line(capsys, argv, needle):
-    from edge.cli import main
+    from cli.main import main
     assert main(["quantize", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and "\n" not in err and "Traceback" not in err
@@ -131,7 +131,7 @@ def test_cli_usage_errors_are_one_line(capsys, argv, needle):
 def test_cli_default_out_is_the_default_bundle(monkeypatch, tmp_path):
     import argparse
     from edge.paths import default_bundle_dir
-    from quantize.cli import _out_dir, add_quantize_parser
+    from cli.quantize_cmd import _out_dir, add_quantize_parser
     parser = argparse.ArgumentParser()
     add_quantize_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["quantize"])

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from edge.cli import main
+from cli.main import main
 from quantize.bundle_writer import BundleWriteError, check_out_dir, is_our_bundle
 from tests.test_bundle_loader import bundle_template, make_bundle  # noqa: F401  (fixture)
 

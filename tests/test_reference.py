@@ -82,7 +82,7 @@ def test_newest_frame_only_sees_its_causal_prefix(tiny_model, tokenizer):
 
 
 def test_inspect_smol_counts():
-    out = subprocess.run([sys.executable, "-m", "edge.cli", "inspect", "--preset", "smol", "--json"],
+    out = subprocess.run([sys.executable, "-m", "cli.main", "inspect", "--preset", "smol", "--json"],
                          capture_output=True, text=True, check=True).stdout
     import json
     parts = {r["part"]: r["parameters"] for r in json.loads(out)["parts"]}

@@ -6,9 +6,10 @@ import math
 import pytest
 
 from edge.config import TINY, with_overrides
-from runtime.loop import FakeClock, Loop
+from runtime.loop import Loop
+from runtime.testing import FakeClock
 from runtime.scheduler import CostModel, ReasonState, decide
-from runtime.stages import FakeStages
+from runtime.testing import FakeStages
 
 DECODING = ReasonState("decode", tokens=10, max_tokens=128)
 
@@ -109,7 +110,7 @@ def test_a_step_that_cannot_fit_never_starts():
 
 
 def test_an_overrun_tick_skips_reasoning_and_counts_a_miss():
-    from runtime.stages import Fault, FaultyStages
+    from runtime.testing import Fault, FaultyStages
     loop, clock = make_loop({"encode": 0.020, "backbone": 0.005, "plan": 0.001,
                              "reason_step": 0.005})
     loop.tick()

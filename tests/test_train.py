@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from edge.cli import main
+from cli.main import main
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_train_out_must_be_safetensors(tmp_path, capsys):
 
 def test_replay_drive_gives_the_synthetic_targets(tmp_path):
     from edge.sources import SyntheticSource, write_replay
-    from edge.training.features import DriveSpec, read_drive
+    from training.features import DriveSpec, read_drive
     src = SyntheticSource(seed=2)
     write_replay((src.frame_at(i) for i in range(60)), tmp_path)
     _, want = read_drive(DriveSpec("synthetic", "2", 60))
@@ -104,7 +104,7 @@ def test_replay_drive_gives_the_synthetic_targets(tmp_path):
 
 def test_replay_without_poses_is_refused(tmp_path):
     from edge.sources import SyntheticSource, write_replay
-    from edge.training.features import DriveSpec, TrainingDataError, read_drive
+    from training.features import DriveSpec, TrainingDataError, read_drive
     f = SyntheticSource(seed=2).frame_at(0)
     f.truth = None
     write_replay([f], tmp_path)
@@ -114,7 +114,7 @@ def test_replay_without_poses_is_refused(tmp_path):
 
 def test_fold_input_norm_is_exact():
     from edge.model.dsdrive import mlp_head
-    from edge.training.fit import fold_input_norm, input_norm
+    from training.fit import fold_input_norm, input_norm
     torch.manual_seed(0)
     head = mlp_head(16, 10)
     x = (torch.randn(32, 16) * torch.linspace(0.1, 30, 16) + 5).numpy()

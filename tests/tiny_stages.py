@@ -22,7 +22,7 @@ def tiny_stages() -> SimpleNamespace:
     from edge.sources import DEFAULT_INSTRUCTIONS, SyntheticSource
     from quantize.export import export_stage
     from quantize.pipeline import load_tokenizer
-    from quantize.spec import STAGES, stage_specs
+    from edge.contract import STAGES, stage_specs
     from quantize.stages import example_inputs, stage_modules
 
     model, _ = build_model(TINY)

@@ -83,9 +83,9 @@ def _fail(msg: str, code: int) -> int:
 
 def train_main(args) -> int:
     from edge.config import PRESETS
-    from edge.training.features import TrainingDataError, parse_sources
-    from edge.training.fit import FitOptions
-    from edge.training.train import TrainError, TrainOptions, check_output, train
+    from training.features import TrainingDataError, parse_sources
+    from training.fit import FitOptions
+    from training.train import TrainError, TrainOptions, check_output, train
     if args.preset not in PRESETS:
         return _fail(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}", 2)
     for name, v, lo in (("--frames", args.frames, 8), ("--batch", args.batch, 1),

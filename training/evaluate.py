@@ -8,7 +8,7 @@ from edge.answer import parse_waypoints
 from edge.drive import constant_velocity_waypoints
 from edge.heads import p_end_from_logits
 from edge.model.dsdrive import DSDrive
-from edge.training.fit import Dataset, answer_inputs, seen_before
+from training.fit import Dataset, answer_inputs, seen_before
 
 
 @torch.no_grad()

@@ -158,7 +158,7 @@ def export_encoder(model: DSDrive, path: Path, example: dict[str, np.ndarray]) -
     `path` (a folder: encoder.onnx + its external data), written whole or not at all."""
     import shutil
     from quantize.export import export_stage
-    from quantize.spec import stage_specs
+    from edge.contract import stage_specs
     from quantize.stages import EncoderStage
     tmp = path.with_name(path.name + ".part")
     shutil.rmtree(tmp, ignore_errors=True)

@@ -133,7 +133,7 @@ def make_parents(paths: dict[str, list[Path]]) -> None:
 def profile_main(args) -> int:
     from runtime.loop import Loop
     from runtime.profiler import Collector, count_stages
-    from runtime.run_cli import SetupError, host_note, prepare
+    from cli.prepare import SetupError, host_note, prepare
 
     if not 1 <= args.ticks <= MAX_TICKS or not 0 <= args.warmup_ticks <= MAX_TICKS:
         return _err(f"--ticks must be in 1..{MAX_TICKS} and --warmup-ticks in 0..{MAX_TICKS}, "

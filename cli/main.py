@@ -11,11 +11,11 @@ import sys
 
 # command -> (module, parser builder, entry point); entry points return an exit code.
 COMMANDS = {
-    "quantize": ("quantize.cli", "add_quantize_parser", "quantize_main"),
-    "run": ("runtime.run_cli", "add_run_parser", "run_main"),
-    "profile": ("runtime.profile_cli", "add_profile_parser", "profile_main"),
-    "inspect": ("edge.inspect_cmd", "add_inspect_parser", "inspect_main"),
-    "train": ("edge.training.cli", "add_train_parser", "train_main"),
+    "quantize": ("cli.quantize_cmd", "add_quantize_parser", "quantize_main"),
+    "run": ("cli.run_cmd", "add_run_parser", "run_main"),
+    "profile": ("cli.profile_cmd", "add_profile_parser", "profile_main"),
+    "inspect": ("cli.inspect_cmd", "add_inspect_parser", "inspect_main"),
+    "train": ("cli.train_cmd", "add_train_parser", "train_main"),
 }
 SUMMARY = {
     "quantize": "export the model in stages and quantize them into a verified bundle",

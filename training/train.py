@@ -1,7 +1,7 @@
 """`train` end to end: sources -> cached frozen features -> fitted heads -> held-out
 metrics -> a safetensors checkpoint in LMDrive's key names + a JSON report.
 
-Library code: raises TrainError / TrainingDataError (one line); edge/training/cli.py prints.
+Library code: raises TrainError / TrainingDataError (one line); cli/train_cmd.py prints.
 """
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from edge.config import get_preset
-from edge.training.features import TrainingDataError, cache_dir, load_samples, parse_sources
-from edge.training.fit import Dataset, FitOptions, fit
+from training.features import cache_dir, load_samples, parse_sources
+from training.fit import Dataset, FitOptions, fit
 
 CHECKPOINT_FORMAT = "dsdrive-edge-heads"
 TRAINED_PARTS = ("waypoints_predictor", "end_predictor", "reasoning_head")
@@ -109,7 +109,7 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
     from edge.model.build import build_model, default_weights
     from edge.paths import home
     from quantize.pipeline import load_tokenizer
-    from edge.training.evaluate import answer_metrics, planning_metrics, teacher_forced_accuracy
+    from training.evaluate import answer_metrics, planning_metrics, teacher_forced_accuracy
 
     t_all = time.perf_counter()
     try:

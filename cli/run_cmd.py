@@ -15,7 +15,6 @@ import json
 import os
 import signal
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 DESCRIPTION = ("Run the planning + reasoning loop: plan every tick at the profile's rate, "
@@ -280,75 +279,6 @@ def _err(msg: str) -> int:
     return 2
 
 
-class SetupError(ValueError):
-    """Profile, bundle, tokenizer or source that cannot be used (one line)."""
-
-
-@dataclass
-class Prepared:
-    profile: object
-    bundle_dir: Path
-    bundle: object
-    stages: object
-    golden_errors: dict
-    tokenizer: object
-    source: object
-    profile_why: str | None = None      # --profile auto: which profile and why
-
-
-def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prepared:
-    """Load the profile, verify the bundle, open its sessions, run the golden check,
-    open the source: everything `run` and `profile` need before the loop. SetupError."""
-    from edge.paths import default_bundle_dir
-    from edge.sources import SourceError, open_source
-    from edge.tokenizer import Tokenizer, TokenizerError
-    from runtime.bundle import BundleError, load_bundle
-    from runtime.profiles import AUTO, ProfileError, auto_profile, load_profile
-    from runtime.stages import OrtStages, golden_check
-    why = None
-    try:
-        if profile_name == AUTO:
-            profile, why = auto_profile()
-        else:
-            profile = load_profile(profile_name)
-    except ProfileError as e:
-        raise SetupError(str(e)) from None
-    bundle_dir = Path(bundle_arg) if bundle_arg else default_bundle_dir()
-    if not bundle_arg and not bundle_dir.exists():
-        raise SetupError(f"no bundle at {bundle_dir}; build the default one with "
-                         f"`dsdrive-edge quantize`")
-    try:
-        bundle = load_bundle(bundle_dir)
-        stages = OrtStages(bundle, profile)
-        errors = golden_check(bundle, stages)
-        tokenizer = Tokenizer.from_file(bundle.tokenizer_path)
-        _check_tokenizer(tokenizer, bundle, TokenizerError)
-        source = open_source(source_spec, profile.loop.tick_hz)
-    except (BundleError, TokenizerError, SourceError, ValueError, OSError) as e:
-        raise SetupError(str(e)) from None
-    return Prepared(profile, bundle_dir, bundle, stages, errors, tokenizer, source, why)
-
-
-def _check_tokenizer(tok, bundle, error) -> None:
-    """Refuse, before any tick, a tokenizer the loop could not use: no BOS or EOS (the
-    reasoning answer starts and stops with them) or ids the token table has no row for."""
-    rows = bundle.config.backbone.vocab_size
-    specials = (tok.bos_id, tok.eos_id)            # TokenizerError when one is unknown
-    if tok.vocab_size > rows or max(specials) >= rows:
-        raise error(f"{bundle.tokenizer_path}: tokenizer has {tok.vocab_size} ids, more than "
-                    f"the token table's {rows} rows")
-
-
-def host_note(profile) -> str | None:
-    """The plain statement `run` and `profile` make when this host is not the device."""
-    from runtime.profiles import host_matches
-    if host_matches(profile):
-        return None
-    return (f"note: this host is not a {profile.device.name}; running with the {profile.name} "
-            f"profile's budget, threads and tick rate on the providers available here. Every "
-            f"time below is this host's, not the device's.")
-
-
 def run_main(args) -> int:
     """Load, verify, warm up, then tick until --ticks/--seconds, the source's end, SIGINT
     (Ctrl-C) or SIGTERM."""
@@ -360,6 +290,7 @@ def run_main(args) -> int:
 
 
 def _run_main(args, signals: SignalStop) -> int:
+    from cli.prepare import SetupError, host_note, prepare
     from edge.paths import default_bundle_dir
     from runtime.loop import Loop
 
