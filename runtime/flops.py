@@ -547,13 +547,22 @@ def count_graph(model_or_path, input_shapes: Mapping[str, Sequence[int]] | None 
     ValueError for an unknown input name or a missing/misranked shape; see the module
     docstring for the counting conventions.
     """
-    onnx = _onnx()
     model, base_dir = _load(model_or_path)
-    sk = _skeleton(model, input_shapes, base_dir)
-    shapes, notes = _infer(sk)
-    bits = _bits_table()
+    shapes, notes = _infer(_skeleton(model, input_shapes, base_dir))
     g = model.graph
+    weights = _weights(g, shapes)
+    t = _Tally(_Ctx(shapes, {o: n for n in g.node for o in n.output if o}, _bits_table()),
+               weights, list(notes))
+    for name in (i.name for i in g.input if i.name not in weights):
+        dims, et = shapes.get(name, (None, 0))
+        t.activation += (_nbytes(dims, et, t.ctx.bits) or 0) if dims is not None else 0
+    for i, node in enumerate(g.node):
+        t.node(i, node)
+    return t.cost()
 
+
+def _weights(g, shapes: dict) -> dict[str, int]:
+    """Initializer and Constant-node value -> bytes stored (Constant shapes into `shapes`)."""
     weights = {t.name: tensor_nbytes(t) for t in g.initializer}
     for n in g.node:
         if n.op_type == "Constant":
@@ -561,88 +570,97 @@ def count_graph(model_or_path, input_shapes: Mapping[str, Sequence[int]] | None 
             if v is not None:
                 weights[n.output[0]] = tensor_nbytes(v)
                 shapes[n.output[0]] = (tuple(v.dims), v.data_type)
-    producers = {o: n for n in g.node for o in n.output if o}
-    ctx = _Ctx(shapes, producers, bits)
+    return weights
 
-    per_op: dict[str, dict[str, int]] = {}
-    by_prec: dict[str, int] = {}
-    uncounted: list[str] = list(notes)
-    referenced: dict[str, None] = {}          # initializer names in first-use order
-    full_read: set[str] = set()
-    gathered: dict[str, int] = {}             # table -> bytes of the rows gathered
-    activation = 0
-    node_count = 0
 
-    for name in (i.name for i in g.input if i.name not in weights):
-        dims, et = shapes.get(name, (None, 0))
-        activation += (_nbytes(dims, et, bits) or 0) if dims is not None else 0
+class _Tally:
+    """The running count over a graph's nodes, in order; `cost()` totals it."""
 
-    for i, node in enumerate(g.node):
+    def __init__(self, ctx: _Ctx, weights: dict[str, int], uncounted: list[str]):
+        self.ctx, self.weights, self.uncounted = ctx, weights, uncounted
+        self.per_op: dict[str, dict[str, int]] = {}
+        self.by_prec: dict[str, int] = {}
+        self.referenced: dict[str, None] = {}      # initializer names in first-use order
+        self.full_read: set[str] = set()
+        self.gathered: dict[str, int] = {}         # table -> bytes of the rows gathered
+        self.activation = 0
+        self.node_count = 0
+        a = _onnx().AttributeProto
+        self._graph_attrs = (a.GRAPH, a.GRAPHS)
+
+    def node(self, i: int, node) -> None:
         label = f"{node.name or f'#{i}'} ({node.op_type})"
-        op = per_op.setdefault(node.op_type, {"count": 0, "flops": 0, "weight_bytes": 0,
-                                               "activation_bytes": 0})
+        op = self.per_op.setdefault(node.op_type, {"count": 0, "flops": 0, "weight_bytes": 0,
+                                                   "activation_bytes": 0})
         op["count"] += 1
-        if node.op_type not in _VIEWS and node.op_type not in _SHAPE_ONLY:
-            node_count += 1
-        if any(a.type in (onnx.AttributeProto.GRAPH, onnx.AttributeProto.GRAPHS)
-               for a in node.attribute):
-            uncounted.append(f"{label}: holds a subgraph (not counted)")
-            continue
+        view = node.op_type in _VIEWS or node.op_type in _SHAPE_ONLY
+        self.node_count += not view
+        if any(a.type in self._graph_attrs for a in node.attribute):
+            self.uncounted.append(f"{label}: holds a subgraph (not counted)")
+            return
+        self._weights_read(node, op)
+        self._flops(node, label, op)
+        if not view:
+            self._outputs(node, label, op)
 
-        # weights this node references (first reference gets the bytes in per_op)
+    def _weights_read(self, node, op: dict) -> None:
+        """Weights this node references (the first reference gets the bytes in per_op);
+        a Gather from a table reads only the rows it gathers."""
         for j, name in enumerate(node.input):
-            if name not in weights or node.op_type == "Constant":
+            if name not in self.weights or node.op_type == "Constant":
                 continue
-            if name not in referenced:
-                referenced[name] = None
-                op["weight_bytes"] += weights[name]
+            if name not in self.referenced:
+                self.referenced[name] = None
+                op["weight_bytes"] += self.weights[name]
             if node.op_type == "Gather" and j == 0:
                 try:
-                    out_dims = ctx.shape(node.output[0])
-                    gathered[name] = gathered.get(name, 0) + (
-                        _nbytes(out_dims, ctx.dtype(name), bits) or weights[name])
+                    out_dims = self.ctx.shape(node.output[0])
+                    self.gathered[name] = self.gathered.get(name, 0) + (
+                        _nbytes(out_dims, self.ctx.dtype(name), self.ctx.bits) or self.weights[name])
                 except _Unknown:
-                    full_read.add(name)
+                    self.full_read.add(name)
             else:
-                full_read.add(name)
+                self.full_read.add(name)
 
+    def _flops(self, node, label: str, op: dict) -> None:
         rule = _RULES.get(node.op_type)
         if rule is None:
-            uncounted.append(f"{label}: no rule for {node.domain + '.' if node.domain else ''}"
-                             f"{node.op_type} (0 flops assumed)")
-        else:
-            try:
-                f, prec = rule(node, ctx)
-            except (_Unknown, IndexError, TypeError, ZeroDivisionError) as e:
-                uncounted.append(f"{label}: {e if isinstance(e, _Unknown) else 'cannot count: ' + repr(e)}")
-            else:
-                op["flops"] += f
-                if f:
-                    by_prec[prec] = by_prec.get(prec, 0) + f
+            self.uncounted.append(f"{label}: no rule for {node.domain + '.' if node.domain else ''}"
+                                  f"{node.op_type} (0 flops assumed)")
+            return
+        try:
+            f, prec = rule(node, self.ctx)
+        except (_Unknown, IndexError, TypeError, ZeroDivisionError) as e:
+            self.uncounted.append(f"{label}: {e if isinstance(e, _Unknown) else 'cannot count: ' + repr(e)}")
+            return
+        op["flops"] += f
+        if f:
+            self.by_prec[prec] = self.by_prec.get(prec, 0) + f
 
-        if node.op_type in _VIEWS or node.op_type in _SHAPE_ONLY:
-            continue
+    def _outputs(self, node, label: str, op: dict) -> None:
+        """Each output written once, from its inferred shape."""
         for out in node.output:
             if not out:
                 continue
-            dims, et = shapes.get(out, (None, 0))
-            nb = _nbytes(dims, et, bits) if dims is not None else None
+            dims, et = self.ctx.shapes.get(out, (None, 0))
+            nb = _nbytes(dims, et, self.ctx.bits) if dims is not None else None
             if nb is None:
-                uncounted.append(f"{label}: output {out!r} shape unknown")
+                self.uncounted.append(f"{label}: output {out!r} shape unknown")
                 continue
             op["activation_bytes"] += nb
-            activation += nb
+            self.activation += nb
 
-    weight_bytes = sum(weights[n] for n in referenced)
-    read = sum(weights[n] for n in full_read) + sum(
-        min(b, weights[n]) for n, b in gathered.items() if n not in full_read)
-    return GraphCost(
-        flops=sum(o["flops"] for o in per_op.values()),
-        weight_bytes=weight_bytes,
-        activation_bytes=activation,
-        per_op={k: OpCost(**v) for k, v in per_op.items()},
-        flops_by_precision=by_prec,
-        weight_bytes_read=read,
-        node_count=node_count,
-        uncounted=tuple(dict.fromkeys(uncounted)),
-    )
+    def cost(self) -> GraphCost:
+        w = self.weights
+        read = sum(w[n] for n in self.full_read) + sum(
+            min(b, w[n]) for n, b in self.gathered.items() if n not in self.full_read)
+        return GraphCost(
+            flops=sum(o["flops"] for o in self.per_op.values()),
+            weight_bytes=sum(w[n] for n in self.referenced),
+            activation_bytes=self.activation,
+            per_op={k: OpCost(**v) for k, v in self.per_op.items()},
+            flops_by_precision=self.by_prec,
+            weight_bytes_read=read,
+            node_count=self.node_count,
+            uncounted=tuple(dict.fromkeys(self.uncounted)),
+        )
