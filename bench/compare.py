@@ -6,12 +6,12 @@ One invocation, the same frames (SyntheticSource(seed=0, tick_hz=10)) for every 
    recomputed every step) on --threads threads, timed per step around --frames frames of
    history. P(end) resets are off (HistoryConfig end_threshold 1.1): the heads are
    untrained, so a random P(end) would otherwise cut the history short.
-2. ours at fp32 / int8 / int4 / default through the real runtime.loop.Loop (OrtStages,
-   frame feed thread, reasoning on, a Collector observer) at a relaxed tick rate (period
-   1.5 x the measured planning cost + 0.3 s; the ticks before the window run back to
-   back) so no measured tick is skipped or late: planning p50/p99 over
-   the ticks around --frames, peak RSS (each variant in a fresh subprocess), bundle size,
-   speed-up over (1).
+2. ours at fp32 / int8 / int4 / default through the real runtime.loop.Loop (built by
+   runtime.loop.build_loop: OrtStages, frame feed thread, reasoning on, a Collector
+   observer) at a relaxed tick rate (period 1.5 x the measured planning cost + 0.3 s;
+   the ticks before the window run back to back) so no measured tick is skipped or
+   late: planning p50/p99 over the ticks around --frames, peak RSS (each variant in a
+   fresh subprocess), bundle size, speed-up over (1).
 3. backbone alone (one 4-token frame step, one reasoning decode token) as tokens/s and GB/s
    of weights read (runtime.flops.count_graph), next to a numpy memory-bandwidth probe;
    the encoder's GFLOP/s next to an onnxruntime GEMM probe at the encoder's precision.
@@ -65,7 +65,7 @@ def peak_rss_mb() -> float:
 
 
 def pct(xs, q) -> float | None:
-    return float(np.percentile(np.asarray(xs, np.float64), q)) if xs else None
+    return float(np.percentile(np.asarray(xs, np.float64), q)) if len(xs) else None
 
 
 # ----------------------------------------------------------------------------- host + probes
@@ -229,7 +229,7 @@ def ours_worker(bundle_dir: str, frames: int, window: int, threads: int, reps: i
 
     from edge.sources import SyntheticSource
     from runtime.kvcache import KVCache
-    from runtime.loop import Loop
+    from runtime.loop import LoopOptions, build_loop
     from runtime.profiler import Collector
     from cli.prepare import prepare
     from edge.contract import stage_specs
@@ -273,19 +273,19 @@ def ours_worker(bundle_dir: str, frames: int, window: int, threads: int, reps: i
             resets.append(rec.reset)
 
     src = SyntheticSource(**SOURCE)
-    loop = Loop(stages, src, profile, cfg=cfg, tokenizer=p.tokenizer,
-                embeddings=p.bundle.embeddings, observers=[col, extra], frame_feed=True,
-                clock=clock, sleep=sleep,
-                history=dataclasses.replace(cfg.history, end_threshold=1.1))
+    loop = build_loop(p.bundle, profile, stages, src, p.tokenizer, LoopOptions(
+        observers=(col, extra), frame_feed=True, clock=clock, sleep=sleep,
+        history=dataclasses.replace(cfg.history, end_threshold=1.1)))
     try:
-        start = loop.start(p.bundle.weight_bytes)
+        start = loop.start()
         loop.run(ticks=hi + 1)
     finally:
         loop.close()
-    rss_loop = max(col.rss_mb) if col.rss_mb else None
+    rss_loop = col.rss_peak_mb
     rss_proc = peak_rss_mb()
-    spans = {k: {"calls": len(v), "median_ms": statistics.median(v), "p99_ms": pct(v, 99)}
-             for k, v in col.span_ms.items()}
+    spans = {k: {"calls": r.seen, "median_ms": statistics.median(r.values()),
+                 "p99_ms": pct(r.values(), 99)} for k, r in col.spans().items()}
+    latency = col.planning_ms.values()
     summ = loop.summary.to_dict()
     # (3) the decoders alone, at the sequence the loop had at `frames`.
     past = min(cache.slots - 4, cfg.history.max_instruction_tokens // 4 + 4 * (frames // 4 + 1))
@@ -299,12 +299,11 @@ def ours_worker(bundle_dir: str, frames: int, window: int, threads: int, reps: i
             "ticks_run": hi + 1, "ticks_measured": [lo, hi],
             "frame_index_measured": [min(frame_index), max(frame_index)] if frame_index else None,
             "resets_in_window": [r for r in resets if r],
-            "latency_ms": {"p50": pct(col.latency_ms, 50), "p99": pct(col.latency_ms, 99),
-                           "max": max(col.latency_ms) if col.latency_ms else None},
+            "latency_ms": {"p50": pct(latency, 50), "p99": pct(latency, 99),
+                           "max": col.planning_ms.total_max},
             "planning_ms": {"p50": pct(planning_ms, 50), "p99": pct(planning_ms, 99)},
             "misses": col.misses, "faults": col.faults, "skipped_slots": summ["skipped_slots"],
-            "spans": spans, "answers": len(col.answers),
-            "tokens": sum(a[0] for a in col.answers),
+            "spans": spans, "answers": col.answers, "tokens": col.tokens,
             "peak_rss_mb_loop": rss_loop, "peak_rss_mb_process": rss_proc, "rss_source": "VmHWM",
             "rss_after_warmup_mb": start.rss_after_mb, "warmup_s": start.warmup_s,
             "backbone_frame_step_ms": bb4, "backbone_past_len": past,

@@ -39,38 +39,8 @@ def add_profile_parser(subparsers):
     return p
 
 
-class TraceObserver:
-    """Each tick's spans onto the planning and reasoning threads of a Chrome trace.
-
-    A write that fails (a full disk) is kept in `error` and ends the trace, not the run:
-    the measurement goes on and `profile` reports the failure at the end (exit 2)."""
-
-    def __init__(self, writer):
-        self.w = writer
-        self.error: OSError | None = None
-
-    def __call__(self, rec) -> None:
-        if self.error is not None:
-            return
-        try:
-            self._write(rec)
-        except OSError as e:
-            self.error = e
-
-    def _write(self, rec) -> None:
-        self.w.complete(f"tick {rec.tick}", "tick", rec.t_start, rec.latency_ms / 1e3
-                        - rec.late_ms / 1e3, "planning",
-                        {"action": rec.action, "missed": rec.missed, "fault": rec.fault})
-        for name, t0, t1 in rec.spans:
-            thread = "reasoning" if name.startswith("reason") else "planning"
-            self.w.complete(name, "stage", t0, t1 - t0, thread)
-        for e in rec.events:
-            self.w.instant(f"reasoning {e.kind}", "reasoning", rec.t_start, "reasoning",
-                           {"tokens": e.tokens, "detail": e.detail})
-        self.w.counter("resident memory", rec.t_start, {"MB": rec.rss_mb})
-
-
-MAX_TICKS = 1_000_000          # measured ticks (the collector keeps one record per tick)
+MAX_TICKS = 1_000_000          # measured ticks (under runtime.stats.PLANNING_WINDOW: every
+                               # tick's latency stays in the report's percentiles)
 
 
 def _err(msg: str) -> int:
@@ -131,9 +101,9 @@ def make_parents(paths: dict[str, list[Path]]) -> None:
 
 
 def profile_main(args) -> int:
-    from runtime.loop import Loop
-    from runtime.profiler import Collector, count_stages
     from cli.prepare import SetupError, host_note, prepare
+    from runtime.loop import LoopOptions, build_loop
+    from runtime.profiler import Collector, count_stages
 
     if not 1 <= args.ticks <= MAX_TICKS or not 0 <= args.warmup_ticks <= MAX_TICKS:
         return _err(f"--ticks must be in 1..{MAX_TICKS} and --warmup-ticks in 0..{MAX_TICKS}, "
@@ -166,9 +136,9 @@ def profile_main(args) -> int:
         if line:
             log(line)
     collector = Collector(warmup_ticks=args.warmup_ticks)
-    loop = Loop(p.stages, p.source, p.profile, cfg=p.bundle.config, tokenizer=p.tokenizer,
-                embeddings=p.bundle.embeddings, reasoning=not args.no_reasoning,
-                observers=[collector], frame_feed=True)
+    loop = build_loop(p.bundle, p.profile, p.stages, p.source, p.tokenizer,
+                      LoopOptions(reasoning=not args.no_reasoning, frame_feed=True,
+                                  observers=(collector,)))
     try:
         return _profile_loop(args, p, loop, collector, costs, log)
     finally:
@@ -178,7 +148,7 @@ def profile_main(args) -> int:
 def _profile_loop(args, p, loop, collector, costs, log) -> int:
     from runtime.memory import MemoryBudgetError
     from runtime.profiler import build_report, markdown, write_plots
-    from runtime.trace import TraceWriter
+    from runtime.trace import TraceObserver, TraceWriter
 
     trace = observer = None
     try:
@@ -190,7 +160,7 @@ def _profile_loop(args, p, loop, collector, costs, log) -> int:
         return _err(f"--trace {args.trace}: {e.strerror or e}")
     log(f"warming up {p.bundle_dir} ...")
     try:
-        start = loop.start(p.bundle.weight_bytes, check_memory=False)
+        start = loop.start(check_memory=False)
     except MemoryBudgetError as e:      # measured below as a failed target instead
         return _err(str(e))
     total = args.warmup_ticks + args.ticks
@@ -209,7 +179,7 @@ def _profile_loop(args, p, loop, collector, costs, log) -> int:
                 observer.error = observer.error or e
     if observer is not None and observer.error is not None:
         failed.append(f"--trace {args.trace}: write failed ({observer.error.strerror or observer.error})")
-    report = build_report(p.profile, p.bundle, collector, loop.summary, costs, start)
+    report = build_report(p.profile, p.bundle, collector, costs, start)
     print(markdown(report))
     if args.report:
         try:

@@ -17,6 +17,8 @@ import signal
 import sys
 from pathlib import Path
 
+from edge.contract import ReasonEventKind
+
 DESCRIPTION = ("Run the planning + reasoning loop: plan every tick at the profile's rate, "
                "reason in the time left, publish steer/throttle/brake.")
 
@@ -114,12 +116,12 @@ class StatusLine:
         if rec.warning:
             self._print(f"tick {rec.tick}: note: {rec.warning}")
         for e in rec.events:
-            if e.kind == "answer":
+            if e.kind == ReasonEventKind.ANSWER:
                 wp = "" if e.waypoints is None else f"\n  waypoints from the answer: {e.waypoints}"
                 text = e.text.strip() or "(no printable text)"
                 self._print(f"answer (tick {e.tick}, {e.tokens} tokens over {e.ticks} ticks, "
                             f"{e.detail}):\n  {text}{wp}")
-            elif e.kind in ("abort", "fault"):
+            elif e.kind in (ReasonEventKind.ABORT, ReasonEventKind.FAULT):
                 self._print(f"tick {e.tick}: reasoning {e.kind}: {e.detail}")
         line = self.format(rec)
         if self.tty:
@@ -132,7 +134,7 @@ class StatusLine:
 
     def format(self, rec) -> str:
         c = rec.controls
-        if any(e.kind == "answer" for e in rec.events):
+        if any(e.kind == ReasonEventKind.ANSWER for e in rec.events):
             reasoning = "answer done"
         elif rec.reason_tokens or rec.reason_steps:
             reasoning = f"reasoning {rec.reason_tokens}/{self.max_tokens}"
@@ -292,7 +294,7 @@ def run_main(args) -> int:
 def _run_main(args, signals: SignalStop) -> int:
     from cli.prepare import SetupError, host_note, prepare
     from edge.paths import default_bundle_dir
-    from runtime.loop import Loop
+    from runtime.loop import LoopOptions, build_loop
 
     out = Out(sys.stdout)
     say = (lambda *a: None) if args.quiet else out.say
@@ -322,9 +324,9 @@ def _run_main(args, signals: SignalStop) -> int:
 
     status = StatusLine(out, profile.loop.tick_hz, bundle.config.reasoning.max_new_tokens,
                         quiet=args.quiet)
-    loop = Loop(stages, source, profile, cfg=bundle.config, tokenizer=tokenizer,
-                embeddings=bundle.embeddings, reasoning=not args.no_reasoning,
-                observers=[status], frame_feed=True)
+    loop = build_loop(bundle, profile, stages, source, tokenizer,
+                      LoopOptions(reasoning=not args.no_reasoning, frame_feed=True,
+                                  observers=(status,)))
     signals.attach(loop)
     try:
         return _run_loop(args, loop, profile, bundle, status, out, note)
@@ -337,21 +339,21 @@ def _run_loop(args, loop, profile, bundle, status, out: Out, note) -> int:
 
     say = (lambda *a: None) if args.quiet else out.say
     log = None
-    need = loop.memory_need(bundle.weight_bytes)
+    need = loop.memory_need()
     budget = profile.loop.memory_budget_mb
     say(f"memory: {need.describe()}; budget {budget:.0f} MB")
     if need.total_mb > budget:
         return _err(f"the bundle needs ~{need.total_mb:.0f} MB before arenas, over the "
                     f"{profile.name} profile's budget of {budget:g} MB")
     try:
-        report = loop.start(bundle.weight_bytes)
+        report = loop.start()
     except MemoryBudgetError as e:
         return _err(str(e))
     say(f"warm-up {report.warmup_s:.1f} s; resident {report.rss_after_mb:.0f} MB of "
         f"{budget:.0f} MB; tick {profile.loop.tick_hz:g} Hz, planning deadline "
         f"{profile.loop.planning_deadline_ms_p99:g} ms")
     if not report.first_frame:
-        say(f"note: no frame from the source within {loop.first_frame_wait_s:g} s; ticking with "
+        say(f"note: no frame from the source within {loop.options.first_frame_wait_s:g} s; ticking with "
             f"SAFE_STOP until frames arrive")
     try:
         if args.log:

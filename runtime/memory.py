@@ -48,8 +48,8 @@ def estimate_need(weight_bytes: int, kv_bytes: int, buffer_bytes: int,
 
 def check_budget(measured_mb: float, budget_mb: float, need: MemoryNeed | None,
                  when: str = "after warm-up") -> None:
-    """Raise MemoryBudgetError when measured_mb exceeds budget_mb (budget <= 0: no budget)."""
-    if budget_mb and budget_mb > 0 and measured_mb > budget_mb:
+    """Raise MemoryBudgetError when measured_mb exceeds budget_mb (a profile's: > 0)."""
+    if measured_mb > budget_mb:
         detail = f"; {need.describe()}" if need else ""
         raise MemoryBudgetError(f"resident memory {when} is {measured_mb:.0f} MB, over the "
                                 f"profile's budget of {budget_mb:.0f} MB{detail}")

@@ -1,19 +1,23 @@
 """The profiler's report: measured stage and tick times, counted work, projections, verdicts.
 
 It observes the same `runtime.loop.Loop` that `run` drives (no second implementation):
-a `Collector` takes each TickRecord, `build_report` turns what it kept plus the bundle's
-graph counts into one JSON-able dict, `markdown` renders it. No torch.
+a `Collector` (runtime.stats.TickStats, fixed memory) aggregates each TickRecord after the
+warm-up ticks, `build_report` turns it plus the bundle's graph counts into one JSON-able
+dict, `markdown` renders it. Percentiles are over the samples the rings hold: every tick
+of any run the CLI allows (PLANNING_WINDOW), the last SPAN_WINDOW calls of each span.
+No torch.
 """
 from __future__ import annotations
 
 import platform
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 
 import numpy as np
 
+from edge.contract import ReasonPhase, Span
 from runtime.flops import GraphCost, count_graph
 from runtime.profiles import Profile, host_fingerprint, host_matches
-from runtime.stats import summarize
+from runtime.stats import SPAN_WINDOW, TickStats, summarize
 from runtime.verdict import Target, achieved, check, overall, project
 
 REPORT_SCHEMA = "dsdrive-edge-profile-report"
@@ -21,36 +25,16 @@ REPORT_VERSION = 1
 PS = (50, 90, 99, 99.9)
 
 # Loop span name -> bundle stage whose graph did the work (per call).
-SPAN_STAGE = {"encode": "encoder", "backbone": "backbone", "plan": "plan_heads",
-              "reason:decode": "reason"}
+SPAN_STAGE = {Span.ENCODE: "encoder", Span.BACKBONE: "backbone", Span.PLAN: "plan_heads",
+              Span.reason(ReasonPhase.DECODE): "reason"}
+HOST_SPANS = (Span.PREPROCESS, Span.reason(ReasonPhase.PREFILL))   # rows without a graph count
 
 
-@dataclass
-class Collector:
-    """Loop observer: keeps per-tick figures after the first `warmup_ticks` ticks."""
-    warmup_ticks: int = 0
-    latency_ms: list = field(default_factory=list)        # slot to published control
-    misses: int = 0
-    span_ms: dict = field(default_factory=dict)           # span name -> [ms per call]
-    answers: list = field(default_factory=list)           # (tokens, ticks, compute_ms)
-    rss_mb: list = field(default_factory=list)
-    ticks_seen: int = 0
-    faults: int = 0
+class Collector(TickStats):
+    """Loop observer: TickStats with per-span rings, after the first `warmup_ticks` ticks."""
 
-    def __call__(self, rec) -> None:
-        self.ticks_seen += 1
-        if rec.tick < self.warmup_ticks:
-            return
-        self.latency_ms.append(rec.latency_ms)
-        self.misses += bool(rec.missed)
-        self.faults += rec.fault is not None
-        for name, t0, t1 in rec.spans:
-            key = name.split("#")[0]
-            self.span_ms.setdefault(key, []).append((t1 - t0) * 1e3)
-        for e in rec.events:
-            if e.kind == "answer":
-                self.answers.append((e.tokens, e.ticks, e.compute_ms))
-        self.rss_mb.append(rec.rss_mb)
+    def __init__(self, warmup_ticks: int = 0):
+        super().__init__(warmup_ticks=warmup_ticks, span_window=SPAN_WINDOW)
 
 
 def stage_shapes(cfg) -> dict[str, dict[str, tuple]]:
@@ -72,64 +56,22 @@ def count_stages(bundle) -> dict[str, GraphCost]:
     return {name: count_graph(str(bundle.stages[name].path), shapes[name]) for name in shapes}
 
 
-def build_report(profile: Profile, bundle, collector: Collector, summary,
+def build_report(profile: Profile, bundle, collector: Collector,
                  costs: dict[str, GraphCost], start_report=None) -> dict:
     """Everything the profile command prints and writes, with verdicts per target."""
     host_is_device = host_matches(profile)
-    period_ms = profile.tick_period_ms
-    ls = profile.loop
-    stages = {}
-    for span, stage in SPAN_STAGE.items():
-        times = collector.span_ms.get(span, [])
-        row = {"calls": len(times), "ms": summarize(times, PS)}
-        cost = costs.get(stage)
-        if cost is not None:
-            row["flops"] = cost.flops
-            row["bytes_moved"] = cost.bytes_moved
-            row["weight_bytes"] = cost.weight_bytes
-            if times:
-                row["achieved_on_host"] = achieved(cost, float(np.median(times)),
-                                                   profile.device, profile.projection)
-            proj = project(cost, profile.device, profile.projection)   # the graph's own precision split
-            row["projected_ms"] = {"ms": proj.ms, "compute_ms": proj.compute_ms,
-                                   "memory_ms": proj.memory_ms, "bound": proj.bound}
-        stages[stage] = row
-    for span in ("preprocess", "reason:prefill"):
-        if collector.span_ms.get(span):
-            stages[span] = {"calls": len(collector.span_ms[span]),
-                            "ms": summarize(collector.span_ms[span], PS)}
-
-    tick = summarize(collector.latency_ms, PS)
-    tokens = sum(a[0] for a in collector.answers)
-    compute_s = sum(a[2] for a in collector.answers) / 1e3
-    answer_s = [a[1] * period_ms / 1e3 for a in collector.answers]   # ticks spanned x period
-    rss = collector.rss_mb
-    memory = {"peak_rss_mb": max(rss) if rss else None,
-              "growth_mb": (rss[-1] - rss[0]) if len(rss) > 1 else 0.0,
-              "budget_mb": ls.memory_budget_mb}
-    if start_report is not None:
-        memory["after_warmup_mb"] = start_report.rss_after_mb
-        memory["need"] = start_report.need.describe()
-    reasoning = {"answers": len(collector.answers), "tokens": tokens,
-                 "tokens_per_s": tokens / compute_s if compute_s > 0 else None,
-                 "answer_latency_s": summarize(answer_s, PS)}
-
-    kind = "verified" if host_is_device else "projected"
+    stages = stage_rows(collector, costs, profile)
+    tick = summarize(collector.planning_ms.values(), PS)
+    answer_s = collector.answer_ticks.values() * profile.tick_period_ms / 1e3   # spanned x period
+    memory = _memory(collector, profile, start_report)
     if host_is_device:
-        plan_p99 = tick["p99"]
-        answer_latency = max(answer_s) if answer_s else None
         projection = None
+        plan_p99, answer_latency = tick["p99"], float(answer_s.max()) if answer_s.size else None
     else:
         projection = _project_tick(stages, profile, bundle.config.reasoning.max_new_tokens)
-        plan_p99 = projection["planning_ms"]
-        answer_latency = projection["answer_s"]
-    targets = [
-        Target("planning p99", plan_p99, ls.planning_deadline_ms_p99, "ms", kind),
-        Target("peak resident memory", memory["peak_rss_mb"], ls.memory_budget_mb, "MB",
-               "verified"),
-        Target("reasoning answer latency", answer_latency, ls.reasoning_answer_s, "s", kind),
-    ]
-    verdicts = check(targets)
+        plan_p99, answer_latency = projection["planning_ms"], projection["answer_s"]
+    verdicts = check(_targets(profile, host_is_device, plan_p99, memory["peak_rss_mb"],
+                              answer_latency))
     return {
         "schema": REPORT_SCHEMA, "version": REPORT_VERSION,
         "profile": profile.name, "device": profile.device.name,
@@ -139,18 +81,73 @@ def build_report(profile: Profile, bundle, collector: Collector, summary,
         "bundle": {"dir": str(bundle.root), "preset": bundle.config.name,
                    "precisions": {n: s.precision for n, s in bundle.stages.items()},
                    "weight_bytes": bundle.weight_bytes},
-        "ticks": {"measured": len(collector.latency_ms), "warmup_excluded": collector.warmup_ticks,
+        "ticks": {"measured": collector.ticks, "warmup_excluded": collector.warmup_ticks,
                   "deadline_misses_on_host": collector.misses, "faults": collector.faults,
-                  "tick_hz": ls.tick_hz},
+                  "tick_hz": profile.loop.tick_hz},
         "tick_ms_on_host": tick,
         "stages": stages,
-        "reasoning": reasoning,
+        "reasoning": _reasoning(collector, answer_s),
         "memory": memory,
         "projection": projection,
         "targets": [v.to_dict() for v in verdicts],
         "overall": overall(verdicts),
         "passed": all(v.passed for v in verdicts),
     }
+
+
+def stage_rows(collector: Collector, costs: dict[str, GraphCost], profile: Profile) -> dict:
+    """Per bundle stage: calls, ms percentiles, counted work, achieved rate on this host
+    and the roofline projection on the device; then the host-only spans that ran."""
+    spans = collector.spans()
+    stages = {}
+    for span, stage in SPAN_STAGE.items():
+        ring = spans.get(span)
+        times = ring.values() if ring is not None else np.zeros(0)
+        row = {"calls": ring.seen if ring is not None else 0, "ms": summarize(times, PS)}
+        cost = costs.get(stage)
+        if cost is not None:
+            row["flops"] = cost.flops
+            row["bytes_moved"] = cost.bytes_moved
+            row["weight_bytes"] = cost.weight_bytes
+            if times.size:
+                row["achieved_on_host"] = achieved(cost, float(np.median(times)),
+                                                   profile.device, profile.projection)
+            proj = project(cost, profile.device, profile.projection)   # the graph's own precision split
+            row["projected_ms"] = {"ms": proj.ms, "compute_ms": proj.compute_ms,
+                                   "memory_ms": proj.memory_ms, "bound": proj.bound}
+        stages[stage] = row
+    for span in HOST_SPANS:
+        if span in spans:
+            stages[span] = {"calls": spans[span].seen, "ms": summarize(spans[span].values(), PS)}
+    return stages
+
+
+def _memory(collector: Collector, profile: Profile, start_report) -> dict:
+    """Peak and growth (last - first) of the measured ticks' resident set, MB."""
+    growth = collector.rss_last_mb - collector.rss_first_mb if collector.ticks > 1 else 0.0
+    memory = {"peak_rss_mb": collector.rss_peak_mb, "growth_mb": growth,
+              "budget_mb": profile.loop.memory_budget_mb}
+    if start_report is not None:
+        memory["after_warmup_mb"] = start_report.rss_after_mb
+        memory["need"] = start_report.need.describe()
+    return memory
+
+
+def _reasoning(collector: Collector, answer_s: np.ndarray) -> dict:
+    compute_s = collector.answer_compute_ms / 1e3
+    return {"answers": collector.answers, "tokens": collector.tokens,
+            "tokens_per_s": collector.tokens / compute_s if compute_s > 0 else None,
+            "answer_latency_s": summarize(answer_s, PS)}
+
+
+def _targets(profile: Profile, host_is_device: bool, plan_p99, peak_rss_mb,
+             answer_latency) -> list[Target]:
+    ls, kind = profile.loop, "verified" if host_is_device else "projected"
+    return [
+        Target("planning p99", plan_p99, ls.planning_deadline_ms_p99, "ms", kind),
+        Target("peak resident memory", peak_rss_mb, ls.memory_budget_mb, "MB", "verified"),
+        Target("reasoning answer latency", answer_latency, ls.reasoning_answer_s, "s", kind),
+    ]
 
 
 def _project_tick(stages: dict, profile: Profile, max_new_tokens: int) -> dict:
@@ -239,7 +236,7 @@ def write_plots(report: dict, collector: Collector, prefix: str) -> list[str]:
         import matplotlib.pyplot as plt
     except ImportError:
         return []
-    lat = np.asarray(collector.latency_ms)
+    lat = collector.planning_ms.values()          # ms, the measured ticks (the ring's window)
     if lat.size == 0:
         return []
     paths = []

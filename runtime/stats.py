@@ -1,5 +1,8 @@
 """Latency statistics for the loop and the profiler (numpy only, no torch).
 
+`TickStats` is the one aggregate of a loop's TickRecords, in fixed memory: the run's
+summary (runtime.summary.Summary) is one, the profiler's report and plots read another.
+
 Percentiles use numpy's default ("linear") interpolation: for n sorted samples the
 p-th percentile sits at rank p/100 * (n - 1), interpolated between neighbours. So one
 sample is every percentile, p0 is the minimum and p100 the maximum.
@@ -13,6 +16,8 @@ from __future__ import annotations
 from typing import Iterable, Sequence
 
 import numpy as np
+
+from edge.contract import ReasonEventKind, ReasonPhase, Span, TickAction
 
 DEFAULT_PS = (50, 90, 99, 99.9)
 
@@ -141,3 +146,83 @@ class RollingStats:
         out = summarize(self._window(), ps)
         out["seen"] = self.seen
         return out
+
+
+# Samples a TickStats holds for its percentiles (the counts, means and maxima cover every
+# sample however long the run). float64 rings, touched only as they fill.
+PLANNING_WINDOW = 1 << 20     # tick latencies: ~29 h at 10 Hz, 8 MB when full
+SPAN_WINDOW = 1 << 16         # calls per span name: 512 KB each when full
+ANSWER_WINDOW = 1 << 12       # answers (ticks each spanned)
+SPAN_NAMES = (*Span, Span.reason(ReasonPhase.PREFILL), Span.reason(ReasonPhase.DECODE))
+
+
+class TickStats:
+    """Fixed-memory aggregate of a loop's TickRecords; an observer (call it with each).
+
+    Ticks before `warmup_ticks` are counted in `ticks_seen` and left out of everything
+    else. Counts and totals cover every tick after that; latencies (ms, slot to control),
+    span times (ms per call, when `span_window` > 0) and answer spans (ticks) go to
+    preallocated rings (RollingStats), so a run of days does not grow.
+    """
+
+    def __init__(self, warmup_ticks: int = 0, planning_window: int = PLANNING_WINDOW,
+                 span_window: int = 0, answer_window: int = ANSWER_WINDOW):
+        self.warmup_ticks = warmup_ticks
+        self.ticks_seen = self.ticks = 0
+        self.planned = self.held = self.safe_stops = 0
+        self.misses = self.over_budget = self.skipped_slots = self.warnings = self.faults = 0
+        self.answers = self.aborted = self.reason_faults = self.tokens = 0
+        self.reason_s = 0.0                     # every reasoning step, aborted answers' too
+        self.answer_compute_ms = 0.0            # the steps of completed answers
+        self.planning_ms = RollingStats(planning_window)
+        self.answer_ticks = RollingStats(answer_window)
+        self.span_ms = {name: RollingStats(span_window) for name in SPAN_NAMES} \
+            if span_window > 0 else {}
+        self.rss_first_mb = self.rss_last_mb = self.rss_peak_mb = None   # measured ticks
+
+    def __call__(self, rec) -> None:
+        self.add(rec)
+
+    def add(self, rec) -> None:
+        self.ticks_seen += 1
+        if rec.tick < self.warmup_ticks:
+            return
+        self.ticks += 1
+        self.planned += rec.action == TickAction.PLAN
+        self.held += rec.action == TickAction.HOLD
+        self.safe_stops += rec.action == TickAction.SAFE_STOP
+        self.misses += rec.missed
+        self.over_budget += rec.over_budget
+        self.skipped_slots += rec.skipped_slots
+        self.warnings += rec.warning is not None
+        self.faults += rec.fault is not None
+        self.planning_ms.add(rec.latency_ms)
+        self.reason_s += rec.reason_ms / 1e3
+        self._add_rss(rec.rss_mb)
+        if self.span_ms:
+            for name, t0, t1 in rec.spans:
+                ring = self.span_ms.get(name)
+                if ring is not None:
+                    ring.add((t1 - t0) * 1e3)
+        for e in rec.events:
+            self._add_event(e)
+
+    def _add_event(self, e) -> None:
+        if e.kind == ReasonEventKind.ANSWER:
+            self.answers += 1
+            self.tokens += e.tokens
+            self.answer_ticks.add(e.ticks)
+            self.answer_compute_ms += e.compute_ms
+        elif e.kind in (ReasonEventKind.ABORT, ReasonEventKind.FAULT):
+            self.aborted += 1
+            self.reason_faults += e.kind == ReasonEventKind.FAULT
+
+    def _add_rss(self, mb: float) -> None:
+        if self.rss_first_mb is None:
+            self.rss_first_mb = self.rss_peak_mb = mb
+        self.rss_last_mb = mb
+        self.rss_peak_mb = max(self.rss_peak_mb, mb)
+
+    def spans(self) -> dict[str, RollingStats]:
+        """Span name -> its ring, for the names that ran at least once."""
+        return {name: r for name, r in self.span_ms.items() if r.seen}

@@ -11,6 +11,10 @@ Times: callers pass seconds on the loop's clock (`time.perf_counter()` by defaul
 events carry microseconds since `origin_s` (the writer's creation time unless given), as
 floats with nanosecond resolution. Threads: `tid` is a name or an int; names get a stable
 id and a `thread_name` metadata event, with 'planning' (1) above 'reasoning' (2).
+
+`TraceObserver` writes a loop's TickRecords into one: each tick and its spans (named by
+edge.contract.Span; reasoning steps on the reasoning thread), reasoning events as
+instants, the resident set as a counter.
 """
 from __future__ import annotations
 
@@ -19,6 +23,8 @@ import math
 import os
 import time
 from typing import Any, Mapping
+
+from edge.contract import ReasonPhase, Span
 
 KNOWN_THREADS = {"planning": 1, "reasoning": 2}
 DEFAULT_MAX_EVENTS = 1_000_000     # ~120 MB of JSON at ~120 bytes an event
@@ -139,3 +145,37 @@ class TraceWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+REASON_SPANS = frozenset(Span.reason(p) for p in (ReasonPhase.PREFILL, ReasonPhase.DECODE))
+
+
+class TraceObserver:
+    """Loop observer: each tick's spans onto the planning and reasoning threads of a trace.
+
+    A write that fails (a full disk) is kept in `error` and ends the trace, not the run:
+    the measurement goes on and `profile` reports the failure at the end (exit 2)."""
+
+    def __init__(self, writer: TraceWriter):
+        self.w = writer
+        self.error: OSError | None = None
+
+    def __call__(self, rec) -> None:
+        if self.error is not None:
+            return
+        try:
+            self._write(rec)
+        except OSError as e:
+            self.error = e
+
+    def _write(self, rec) -> None:
+        self.w.complete(f"tick {rec.tick}", "tick", rec.t_start, rec.latency_ms / 1e3
+                        - rec.late_ms / 1e3, "planning",
+                        {"action": rec.action, "missed": rec.missed, "fault": rec.fault})
+        for name, t0, t1 in rec.spans:
+            thread = "reasoning" if name in REASON_SPANS else "planning"
+            self.w.complete(name, "stage", t0, t1 - t0, thread)
+        for e in rec.events:
+            self.w.instant(f"reasoning {e.kind}", "reasoning", rec.t_start, "reasoning",
+                           {"tokens": e.tokens, "detail": e.detail})
+        self.w.counter("resident memory", rec.t_start, {"MB": rec.rss_mb})

@@ -10,7 +10,7 @@ import json
 import time
 from pathlib import Path
 
-from runtime.loop import Loop
+from runtime.loop import Loop, LoopOptions
 from runtime.testing import FakeClock
 from cli.run_cmd import JsonLog
 from runtime.testing import FakeStages, FaultyStages
@@ -29,10 +29,11 @@ def hloop(source, stages=None, clock=None, prof=None, preprocess=cheap_preproces
     clock = clock or FakeClock(10.0)
     st = stages or fake_stages(clock)
     fake = st.inner if isinstance(st, FaultyStages) else st
+    options = LoopOptions(clock=clock, sleep=clock.sleep if isinstance(clock, FakeClock) else time.sleep,
+                          preprocess=preprocess, rss=kw.pop("rss", fixed_rss),
+                          observers=tuple(kw.pop("observers", ())), **kw)
     loop = Loop(st, source, prof or profile(), cfg=CFG, tokenizer=fake.tokenizer,
-                embeddings=fake.embeddings, clock=clock,
-                sleep=clock.sleep if isinstance(clock, FakeClock) else time.sleep,
-                preprocess=preprocess, rss=kw.pop("rss", fixed_rss), **kw)
+                embeddings=fake.embeddings, options=options)
     if start:
         loop.start(check_memory=False)
     return loop

@@ -212,16 +212,15 @@ def test_short_soak_through_onnxruntime_holds_memory_and_raises_nothing(soak_bun
     a FakeClock (no sleeping; each answer completes in its tick). After 300 warm-up
     ticks the resident set must not grow by more than 1 MB; no tick may raise."""
     from runtime.bundle import load_bundle
-    from runtime.loop import Loop
+    from runtime.loop import LoopOptions, build_loop
     from runtime.stages import OrtStages
     from tests.test_bundle_loader import byte_tokenizer
     bundle = load_bundle(soak_bundle)
     prof = profile(reasoning_every_ticks=5)
     prof = dataclasses.replace(prof, runtime=dataclasses.replace(prof.runtime, intra_op_threads=1))
     clock = FakeClock(10.0)
-    loop = Loop(OrtStages(bundle, prof), frames(SOAK_TICKS), prof, cfg=bundle.config,
-                tokenizer=byte_tokenizer(), embeddings=bundle.embeddings, clock=clock,
-                sleep=clock.sleep, preprocess=cheap_preprocess)
+    loop = build_loop(bundle, prof, OrtStages(bundle, prof), frames(SOAK_TICKS), byte_tokenizer(),
+                      LoopOptions(clock=clock, sleep=clock.sleep, preprocess=cheap_preprocess))
     loop.start(check_memory=False)
     raised, rss = 0, []
     for _ in range(SOAK_TICKS):

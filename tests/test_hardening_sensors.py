@@ -19,7 +19,7 @@ import pytest
 from edge.config import MAX_POINTS
 from edge.control import SAFE_STOP
 from edge.sensors import EGO_HALF_SIZE, MAX_RAW_POINTS, MAX_TEXT_CHARS, preprocess
-from runtime.loop import RESET_TIMELINE
+from runtime.intake import RESET_TIMELINE
 from runtime.testing import FakeStages
 from tests.hardening_helpers import assert_every_tick_controls, drive, hloop
 from tests.test_loop import CFG, frame, frames, profile
@@ -294,7 +294,7 @@ PERIOD_MS = 100.0
 
 
 def _on_time(rec) -> bool:
-    from runtime.loop import FRAME_WAIT_MIN
+    from runtime.scheduler import FRAME_WAIT_MIN
     waited = int(WAIT.search(rec.fault).group(1))
     budget = max(rec.deadline_ms - rec.late_ms, FRAME_WAIT_MIN * PERIOD_MS)
     return waited <= budget + 1 and rec.latency_ms <= rec.deadline_ms + 3 * PERIOD_MS

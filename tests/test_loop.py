@@ -20,7 +20,7 @@ from edge.history import History
 from edge.sensors import CAMERA_SHAPES, Frame
 from runtime.kvcache import KVCache
 from runtime.driver import Planner, Reasoner
-from runtime.loop import Loop
+from runtime.loop import Loop, LoopOptions
 from runtime.testing import FakeClock
 from runtime.testing import Fault, FakeStages, FaultyStages
 
@@ -71,9 +71,11 @@ def make_loop(source, stages=None, clock=None, **kw):
     st = stages or FakeStages(CFG, cost_s={"encode": 0.02, "backbone": 0.005, "plan": 0.001,
                                            "reason_step": 0.004}, advance=clock.advance)
     fake = st.inner if isinstance(st, FaultyStages) else st
-    loop = Loop(st, source, kw.pop("prof", None) or profile(), cfg=CFG, tokenizer=fake.tokenizer,
-                embeddings=fake.embeddings, clock=clock, sleep=clock.sleep,
-                preprocess=cheap_preprocess, rss=kw.pop("rss", fixed_rss), **kw)
+    prof = kw.pop("prof", None) or profile()
+    options = LoopOptions(clock=clock, sleep=clock.sleep, preprocess=cheap_preprocess,
+                          rss=kw.pop("rss", fixed_rss), **kw)
+    loop = Loop(st, source, prof, cfg=CFG, tokenizer=fake.tokenizer, embeddings=fake.embeddings,
+                options=options)
     loop.start(check_memory=False)
     return loop
 
@@ -223,9 +225,8 @@ def test_reasoner_matches_recomputed_greedy_decoding():
 # --- the loop: every tick publishes a control; faults -------------------------------------
 
 def test_every_tick_plans_controls_and_reasons():
-    loop = make_loop(frames(40))
     published = []
-    loop.actuator = published.append
+    loop = make_loop(frames(40), actuator=published.append)
     recs = [loop.tick() for _ in range(40)]
     assert len(published) == 40 and all(r.action == "plan" and not r.missed for r in recs)
     answers = [e for r in recs for e in r.events if e.kind == "answer"]
@@ -235,6 +236,50 @@ def test_every_tick_plans_controls_and_reasons():
     s = loop.summary.to_dict()
     assert s["ticks"] == 40 and s["deadline_misses"] == 0 and s["answers"] == len(answers)
     json.dumps([r.to_dict() for r in recs])            # --log lines serialise
+
+
+# The --log line of a record with every field set, as the hand-written to_dict wrote it
+# before it was generated from the fields (`run --log` readers rely on it byte for byte).
+LOG_LINE = (
+    '{"tick": 7, "t_sched": 12.5, "t_start": 12.5031, "late_ms": 3.1, "planning_ms": 41.25, '
+    '"latency_ms": 44.35, "deadline_ms": 50.0, "deadline_kept": false, "action": "hold", '
+    '"fault": "bad frame: speed is not finite", "warning": "instruction truncated", '
+    '"controls": {"steer": -0.125, "throttle": 0.5, "brake": 0.0}, "waypoints": [[0.1, 1.2346], '
+    '[0.2, 2.5], [0.3, 3.75], [0.4, 5.0], [0.5, 6.3333]], "p_end": 0.625, "frame_index": 3, '
+    '"reset": "instruction changed", "attended": 76, "stage_ms": {"preprocess": 3.25, '
+    '"encode": 20.0}, "reason_steps": 2, "reason_ms": 8.5, "reason_tokens": 5, '
+    '"reason_note": "decode fits: 4.8 ms of 50.0 ms", "events": [{"kind": "start", "tick": 7, '
+    '"detail": "first tick", "text": null, "tokens": 0, "waypoints": null, "ticks": 0, '
+    '"compute_ms": 0.0}, {"kind": "answer", "tick": 7, "detail": "first tick", "text": '
+    '"Slow down.", "tokens": 4, "waypoints": [[0.0, 1.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0], '
+    '[0.0, 1.0]], "ticks": 3, "compute_ms": 12.25}], "rss_mb": 123.46, "over_budget": true, '
+    '"skipped_slots": 2}')
+
+
+def test_a_log_line_is_byte_identical_to_the_hand_written_one():
+    from edge.contract import ReasonEventKind, Span, TickAction
+    from edge.control import Controls
+    from runtime.records import ReasonEvent, TickRecord
+    wp = np.array([[0.1, 1.23456789], [0.2, 2.5], [0.3, 3.75], [0.4, 5.0], [0.5, 6.33333]],
+                  np.float32)
+    rec = TickRecord(
+        tick=7, t_sched=12.5, t_start=12.5031, late_ms=3.1, planning_ms=41.25, latency_ms=44.35,
+        deadline_ms=50.0, missed=True, action=TickAction.HOLD,
+        fault="bad frame: speed is not finite", warning="instruction truncated",
+        controls=Controls(steer=-0.125, throttle=0.5, brake=0.0), waypoints=wp,
+        p_end=np.float32(0.625), frame_index=3, reset="instruction changed", attended=76,
+        stage_ms={"preprocess": 3.25, "encode": 20.0}, spans=[(Span.ENCODE, 12.51, 12.53)],
+        reason_steps=2, reason_ms=8.5, reason_tokens=5,
+        reason_note="decode fits: 4.8 ms of 50.0 ms",
+        events=[ReasonEvent(ReasonEventKind.START, 7, "first tick"),
+                ReasonEvent(ReasonEventKind.ANSWER, 7, "first tick", text="Slow down.", tokens=4,
+                            waypoints=[[0.0, 1.0]] * 5, ticks=3, compute_ms=12.25)],
+        rss_mb=123.456789, over_budget=True, skipped_slots=2)
+    assert json.dumps(rec.to_dict(), default=float) == LOG_LINE     # as cli.run_cmd.JsonLog
+    fresh = TickRecord(tick=0, t_sched=0.0, t_start=0.0)
+    row = fresh.to_dict()
+    assert row["controls"] is None and row["waypoints"] is None and row["events"] == []
+    assert row["deadline_kept"] is True and "spans" not in row and "missed" not in row
 
 
 BAD_FRAMES = {
@@ -358,10 +403,11 @@ def test_a_slow_stage_is_a_miss_and_the_loop_catches_up():
 def test_over_budget_start_is_refused_with_need_and_budget():
     from runtime.memory import MemoryBudgetError
     st = FakeStages(CFG)
-    loop = Loop(st, frames(2), profile(), cfg=CFG, tokenizer=st.tokenizer, embeddings=st.embeddings,
-                preprocess=cheap_preprocess, memory_budget_mb=1.0)
+    loop = Loop(st, frames(2), profile(memory_budget_mb=1.0), cfg=CFG, tokenizer=st.tokenizer,
+                embeddings=st.embeddings, weight_bytes=3 << 20,
+                options=LoopOptions(preprocess=cheap_preprocess))
     with pytest.raises(MemoryBudgetError) as e:
-        loop.start(weight_bytes=3 << 20)
+        loop.start()
     msg = str(e.value)
     assert "\n" not in msg and "over the profile's budget of 1 MB" in msg
     assert "need ~3 MB: weights 3" in msg

@@ -6,12 +6,12 @@ import sys
 SCRIPT = r"""
 import sys
 import runtime.loop, runtime.bundle, runtime.stages, cli.run_cmd, runtime.memory
-import runtime.scheduler, runtime.kvcache
+import runtime.scheduler, runtime.kvcache, runtime.profiler, runtime.stats, runtime.trace
 import edge.sensors, edge.control, edge.sources, edge.drive, edge.teacher
 import dataclasses
 from edge.config import TINY, with_overrides
 from edge.sources import SyntheticSource
-from runtime.loop import Loop
+from runtime.loop import Loop, LoopOptions
 from runtime.testing import FakeClock
 from runtime.profiles import load_profile
 from runtime.testing import FakeStages
@@ -20,7 +20,8 @@ cfg = with_overrides(TINY, backbone=dataclasses.replace(TINY.backbone, vocab_siz
 clock = FakeClock()
 st = FakeStages(cfg, cost_s={"encode": 0.05}, advance=clock.advance)
 loop = Loop(st, SyntheticSource(seed=0), load_profile("cpu-2core"), cfg=cfg,
-            tokenizer=st.tokenizer, embeddings=st.embeddings, clock=clock, sleep=clock.sleep)
+            tokenizer=st.tokenizer, embeddings=st.embeddings,
+            options=LoopOptions(clock=clock, sleep=clock.sleep))
 summary = loop.run(ticks=2)
 assert summary.planned == 2 and summary.answers >= 1, summary.to_dict()
 bad = [m for m in ("torch", "onnx") if m in sys.modules]

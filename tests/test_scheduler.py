@@ -6,9 +6,10 @@ import math
 import pytest
 
 from edge.config import TINY, with_overrides
-from runtime.loop import Loop
+from runtime.loop import Loop, LoopOptions
 from runtime.testing import FakeClock
-from runtime.scheduler import CostModel, ReasonState, decide
+from runtime.scheduler import (FRAME_WAIT_MIN, PLAN, CostModel, ReasonState, decide,
+                               frame_wait_until, plan_costs)
 from runtime.testing import FakeStages
 
 DECODING = ReasonState("decode", tokens=10, max_tokens=128)
@@ -60,6 +61,27 @@ def test_nothing_runs_unmeasured_idle_or_complete():
     assert not decide(0.0, 1.0, c, ReasonState("decode", 128, 128)).run
 
 
+def test_the_warm_up_plan_cost_predicts_until_the_first_tick_replaces_it():
+    c = plan_costs()
+    assert c.predict(PLAN) == math.inf
+    c.seed(PLAN, 0.300)                                   # warm-up at the largest shapes
+    c.seed(PLAN, 0.200)                                   # its second pass
+    assert c.predict(PLAN) == pytest.approx(0.200 * 1.2 + 0.002)
+    c.observe(PLAN, 0.030)                                # the first tick's plan
+    assert c.predict(PLAN) == pytest.approx(0.030 * 1.2 + 0.002)
+    for _ in range(40):                                   # a window of 32 recent plans
+        c.observe(PLAN, 0.010 if _ else 0.050)
+    assert c.predict(PLAN) == pytest.approx(0.010 * 1.2 + 0.002)
+
+
+def test_a_frame_is_waited_for_until_planning_must_start_or_a_tenth_of_the_period():
+    # slot 10.0 s, deadline 50 ms, plans 20 ms: wait until 10.030 s
+    assert frame_wait_until(10.0, 10.0, 0.050, 0.1, 0.020) == pytest.approx(10.030)
+    # started 40 ms late: planning cannot meet the deadline; still wait a tenth of 100 ms
+    assert frame_wait_until(10.0, 10.040, 0.050, 0.1, 0.020) == \
+        pytest.approx(10.040 + FRAME_WAIT_MIN * 0.1)
+
+
 # --- the scheduler inside the loop, fake clock -------------------------------------------
 
 CFG = with_overrides(TINY, backbone=dataclasses.replace(TINY.backbone, vocab_size=300),
@@ -76,7 +98,8 @@ def make_loop(cost_s, tick_hz=10.0, deadline_ms=50.0, every=5):
     clock = FakeClock(100.0)
     st = FakeStages(CFG, cost_s=cost_s, advance=clock.advance, end_bias=-20.0)
     loop = Loop(st, frames(200), prof, cfg=CFG, tokenizer=st.tokenizer, embeddings=st.embeddings,
-                clock=clock, sleep=clock.sleep, preprocess=cheap_preprocess, rss=fixed_rss)
+                options=LoopOptions(clock=clock, sleep=clock.sleep, preprocess=cheap_preprocess,
+                                    rss=fixed_rss))
     loop.start(check_memory=False)
     return loop, clock
 

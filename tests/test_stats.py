@@ -1,4 +1,5 @@
-"""Latency statistics agree with numpy and the ring never grows."""
+"""Latency statistics agree with numpy, the ring never grows, and the one tick aggregator
+(TickStats: the run summary, the profiler) holds fixed memory however long the run."""
 from __future__ import annotations
 
 import numpy as np
@@ -78,7 +79,8 @@ def test_rolling_stats_partial_fill():
 
 
 def test_loop_summary_holds_a_fixed_window_and_keeps_the_all_time_worst_case():
-    from runtime.loop import Summary, TickRecord
+    from runtime.records import TickRecord
+    from runtime.summary import Summary
     s = Summary(planning_window=100)
     ring = s.planning_ms._buf
     for i in range(1000):                       # one 900 ms outlier early, then 10..19 ms
@@ -89,3 +91,35 @@ def test_loop_summary_holds_a_fixed_window_and_keeps_the_all_time_worst_case():
     assert p["max"] == 900.0                                       # every tick
     assert p["p50"] == pytest.approx(np.percentile([10.0 + i % 10 for i in range(900, 1000)], 50))
     assert s.to_dict()["planning_ms"] == p and s.to_dict()["ticks_per_answer"] is None
+
+
+def _rec(i: int, **kw):
+    from runtime.records import ReasonEvent, TickRecord
+    from edge.contract import ReasonEventKind, Span, TickAction
+    spans = [(Span.ENCODE, 0.0, 0.020), (Span.reason("decode"), 0.030, 0.034)]
+    events = [ReasonEvent(ReasonEventKind.ANSWER, i, tokens=8, ticks=1 + i % 3, compute_ms=4.0)]
+    return TickRecord(tick=i, t_sched=0.0, t_start=0.0, latency_ms=20.0 + i % 7,
+                      action=TickAction.HOLD if i % 10 == 9 else TickAction.PLAN,
+                      spans=spans, events=events if i % 5 == 0 else [],
+                      rss_mb=100.0 + (i == 12), **kw)
+
+
+def test_tick_stats_leave_out_the_warm_up_and_keep_fixed_rings():
+    from runtime.profiler import Collector
+    from runtime.stats import TickStats
+    s = TickStats(warmup_ticks=3, planning_window=16, span_window=8, answer_window=4)
+    rings = [s.planning_ms._buf, s.answer_ticks._buf, *(r._buf for r in s.span_ms.values())]
+    for i in range(200):
+        s(_rec(i))
+    assert s.ticks_seen == 200 and s.ticks == 197
+    assert s.held == sum(1 for i in range(3, 200) if i % 10 == 9) and s.planned == 197 - s.held
+    assert s.answers == len(range(5, 200, 5)) and s.tokens == 8 * s.answers
+    assert s.answer_compute_ms == 4.0 * s.answers
+    assert s.rss_first_mb == 100.0 and s.rss_peak_mb == 101.0 and s.rss_last_mb == 100.0
+    spans = s.spans()
+    assert set(spans) == {"encode", "reason:decode"} and spans["encode"].seen == 197
+    assert spans["encode"].values() == pytest.approx([20.0] * 8)        # the last 8 calls
+    assert s.planning_ms.total_max == 26.0 and len(s.planning_ms) == 16
+    assert all(a is b for a, b in zip(rings, [s.planning_ms._buf, s.answer_ticks._buf,
+                                              *(r._buf for r in s.span_ms.values())]))
+    assert Collector(warmup_ticks=2).span_ms and not TickStats().span_ms   # the summary keeps none

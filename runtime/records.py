@@ -1,0 +1,105 @@
+"""What the loop yields: one TickRecord per tick (with its ReasonEvents) and the
+StartReport of its warm-up. No torch.
+
+`TickRecord.to_dict()` is the `--log` line: every field under its own name, in field
+order, except the few in `_LOG_FIELDS` (renamed, converted or left out). Enum fields
+(TickAction, ReasonEventKind) are StrEnums, so the JSON carries their string values.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Callable
+
+import numpy as np
+
+from edge.contract import ReasonEventKind, TickAction
+from runtime.memory import MemoryNeed
+
+
+def rounded_waypoints(wp) -> list:
+    """[5, 2] m -> nested lists at 0.1 mm (float64 first, so no float32 digits leak)."""
+    return np.round(np.asarray(wp, np.float64), 4).tolist()
+
+
+@dataclass
+class ReasonEvent:
+    kind: ReasonEventKind
+    tick: int
+    detail: str = ""                  # why it started / aborted / failed
+    text: str | None = None           # answer text
+    tokens: int = 0
+    waypoints: list | None = None     # parsed from the answer, [5][2] m
+    ticks: int = 0                    # ticks the answer spanned (start and end included)
+    compute_ms: float = 0.0           # reasoning step time spent on it
+
+
+@dataclass
+class TickRecord:
+    tick: int
+    t_sched: float                    # s, when the tick was due
+    t_start: float                    # s, when it started
+    late_ms: float = 0.0
+    planning_ms: float = 0.0          # frame + plan + control, from the tick's start
+    latency_ms: float = 0.0           # from the slot to the published control
+    deadline_ms: float = 0.0
+    missed: bool = False
+    action: TickAction = TickAction.PLAN
+    fault: str | None = None          # why this tick did not plan (one line)
+    warning: str | None = None        # planned, but the log should say something (one line)
+    controls: object = None           # edge.control.Controls
+    waypoints: np.ndarray | None = None   # [5, 2] m
+    p_end: float | None = None
+    frame_index: int | None = None
+    reset: str | None = None
+    attended: int = 0
+    stage_ms: dict = field(default_factory=dict)      # span name -> ms this tick
+    spans: list = field(default_factory=list)         # (Span name, start s, end s)
+    reason_steps: int = 0
+    reason_ms: float = 0.0
+    reason_tokens: int = 0            # progress of the answer in flight (0: none)
+    reason_note: str = ""             # the scheduler's last reason this tick
+    events: list = field(default_factory=list)        # ReasonEvent
+    rss_mb: float = 0.0
+    over_budget: bool = False
+    skipped_slots: int = 0            # tick slots that passed unused after this tick
+
+    def add_warning(self, note: str) -> None:
+        """Append one line to the tick's warning ('; ' between several)."""
+        self.warning = f"{self.warning}; {note}" if self.warning else note
+
+    def to_dict(self) -> dict:
+        """The --log line's fields (byte-identical JSON to the hand-written dict it replaced)."""
+        out = {}
+        for f in fields(self):
+            name, convert = _LOG_FIELDS.get(f.name, (f.name, None))
+            if name is None:
+                continue
+            value = getattr(self, f.name)
+            out[name] = value if convert is None else convert(value)
+        return out
+
+
+def _controls(c) -> dict | None:
+    return None if c is None else {"steer": c.steer, "throttle": c.throttle, "brake": c.brake}
+
+
+# field -> (key in the log line, or None: left out; conversion, or None: as is)
+_LOG_FIELDS: dict[str, tuple[str | None, Callable | None]] = {
+    "missed": ("deadline_kept", lambda missed: not missed),
+    "controls": ("controls", _controls),
+    "waypoints": ("waypoints", lambda wp: None if wp is None else rounded_waypoints(wp)),
+    "spans": (None, None),                  # the trace's, not the log's
+    "events": ("events", lambda events: [asdict(e) for e in events]),
+    "rss_mb": ("rss_mb", lambda mb: round(mb, 2)),
+}
+
+
+@dataclass
+class StartReport:
+    need: MemoryNeed
+    rss_before_mb: float
+    rss_after_mb: float
+    budget_mb: float
+    warmup_s: float
+    predicted_ms: dict                # reasoning step kind -> predicted cost, ms
+    first_frame: bool = True          # the first frame came within first_frame_wait_s
