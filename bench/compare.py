@@ -204,7 +204,7 @@ def _relaxed_profile(threads: int, tick_hz: float, tmp: Path) -> Path:
     text = (ROOT / "profiles" / "cpu-2core.toml").read_text()
     for key, value in (("tick_hz", round(tick_hz, 4)), ("planning_deadline_ms_p99", round(1000.0 / tick_hz, 3)),
                        ("memory_budget_mb", 20000), ("reasoning_every_ticks", 10),
-                       ("reasoning_answer_s", 1e4), ("intra_op_threads", threads)):
+                       ("reasoning_answer_s", 3600), ("intra_op_threads", threads)):
         text, n = re.subn(rf"(?m)^{key}\s*=\s*[^#\n]*", f"{key} = {value}  ", text)
         assert n == 1, key
     path = tmp / "bench-relaxed.toml"
