@@ -154,7 +154,7 @@ def _project_tick(stages: dict, profile: Profile, max_new_tokens: int) -> dict:
     """Device figures from the counted work: one planning tick = preprocess (host p99,
     the device CPU is not modelled) + encoder + backbone frame step + plan heads; an
     answer = prefill + max_new_tokens decode steps spread over the slack of each tick."""
-    pre = stages.get("preprocess", {}).get("ms", {}).get("p99") or 0.0
+    pre = stages.get(Span.PREPROCESS, {}).get("ms", {}).get("p99") or 0.0
     parts = {s: stages[s]["projected_ms"]["ms"] for s in ("encoder", "backbone", "plan_heads")
              if "projected_ms" in stages.get(s, {})}
     planning = pre + sum(parts.values())

@@ -1,4 +1,4 @@
-"""Latency statistics for the loop and the profiler (numpy only, no torch).
+"""Latency statistics for the loop and the profiler (numpy; no torch).
 
 `TickStats` is the one aggregate of a loop's TickRecords, in fixed memory: the run's
 summary (runtime.summary.Summary) is one, the profiler's report and plots read another.
