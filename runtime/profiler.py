@@ -14,7 +14,8 @@ from dataclasses import asdict
 
 import numpy as np
 
-from edge.contract import ReasonPhase, Span
+from edge.config import TOKENS_PER_FRAME
+from edge.contract import ReasonPhase, Span, stage_specs
 from runtime.flops import GraphCost, count_graph
 from runtime.profiles import Profile, host_fingerprint, host_matches
 from runtime.stats import SPAN_WINDOW, TickStats, summarize
@@ -37,18 +38,20 @@ class Collector(TickStats):
         super().__init__(warmup_ticks=warmup_ticks, span_window=SPAN_WINDOW)
 
 
+# Tokens per call at which the cached stages are counted: the per-tick work is one
+# 4-token frame step of the backbone and one decode token of the reasoning head.
+COUNTED_T = {"backbone": TOKENS_PER_FRAME, "reason": 1}
+
+
 def stage_shapes(cfg) -> dict[str, dict[str, tuple]]:
-    """Concrete shapes at which each stage's graph is counted: one 4-token frame step of
-    the backbone, one decode token of the reasoning head (the per-tick work)."""
-    bb, r = cfg.backbone, cfg.reasoning
-    kv = (bb.n_layers, 1, bb.n_kv_heads, cfg.max_seq_len, bb.head_dim)
-    rkv = (r.n_layers, 1, r.n_kv_heads, r.max_seq_len, bb.dim // r.n_heads)
-    return {"encoder": {},
-            "backbone": {"embeds": (1, 4, bb.dim), "past_len": (1,), "past_key": kv,
-                         "past_value": kv},
-            "plan_heads": {},
-            "reason": {"embeds": (1, 1, bb.dim), "past_len": (1,), "past_key": rkv,
-                       "past_value": rkv}}
+    """Concrete input shapes at which each stage's graph is counted, from the stage I/O
+    table (symbol "T" set by COUNTED_T); fixed-shape stages need none."""
+    out = {}
+    for name, spec in stage_specs(cfg).items():
+        t = COUNTED_T.get(name)
+        out[name] = {} if t is None else {
+            x.name: tuple(t if d == "T" else d for d in x.shape) for x in spec.inputs}
+    return out
 
 
 def count_stages(bundle) -> dict[str, GraphCost]:
