@@ -5,7 +5,8 @@ that decide speed and accuracy (method, bits, block size, symmetry, accuracy lev
 calibration, K permutation, the weights left at fp32 or at 8 bits), which the manifest
 records as they are.
 
-Recipes (RECIPES, keyed by (stage, precision); measurements in quantize.measure):
+Recipes (RECIPES, keyed by (stage, precision); measurements in quantize.measure) are
+ordered passes, each a frozen dataclass with one `apply`; fp32 is the recipe with none:
 - encoder int8: static QDQ int8 with calibration (SyntheticSource frames) for the
   convolutions, whose activations matter (ResNet and PointPillars feature maps), then
   dynamic int8 for the weight matmuls (vision transformer, Q-Former) and the Q-Former's
@@ -27,64 +28,85 @@ from __future__ import annotations
 import re
 import tempfile
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import onnx
 
+from edge.contract import STAGES, Precision
 from quantize.export import quiet_logs, save_model
-from edge.contract import STAGES
 
-PRECISIONS = ("fp32", "int8", "int4")
+PRECISIONS = tuple(Precision)
+FP32, INT8, INT4 = Precision.FP32, Precision.INT8, Precision.INT4
 # Stated tolerances of a stage graph against the fp32 PyTorch reference (tests, tiny preset):
 # fp32 max |diff| <= 1e-4 x max(1, |out|); quantized max |diff| <= tol x max |out|.
-TOLERANCE = {"fp32": 1e-4, "int8": 0.02, "int4": 0.15}
+TOLERANCE = {FP32: 1e-4, INT8: 0.02, INT4: 0.15}
 WEIGHT_OPS = ("MatMul", "Gemm", "Conv", "ConvTranspose", "Gather")
 
 # Named mixes for --precision; per-stage overrides go on top ("int8,backbone=int4").
-MIXES: dict[str, dict[str, str]] = {
-    "fp32": {"encoder": "fp32", "backbone": "fp32", "plan_heads": "fp32", "reason": "fp32"},
-    "int8": {"encoder": "int8", "backbone": "int8", "plan_heads": "fp32", "reason": "int8"},
+MIXES: dict[str, dict[str, Precision]] = {
+    "fp32": {"encoder": FP32, "backbone": FP32, "plan_heads": FP32, "reason": FP32},
+    "int8": {"encoder": INT8, "backbone": INT8, "plan_heads": FP32, "reason": INT8},
     # The encoder stays int8 in the int4 mix: its time is activations (convolutions,
     # attention over 2506 BEV queries); 4-bit weights made it slower on smol (MatMulNBits
     # at 2506 rows: 966 vs 680 ms, one thread) and worse (frame-token cosine 0.992 vs
     # 0.9998) to save 72 MB. `encoder=int4` still selects it.
-    "int4": {"encoder": "int8", "backbone": "int4", "plan_heads": "fp32", "reason": "int4"},
+    "int4": {"encoder": INT8, "backbone": INT4, "plan_heads": FP32, "reason": INT4},
 }
 # Default: int8 (smol, python -m quantize.measure): waypoint p99 0.069 m, perplexity -0.1%,
 # bundle 432 MB. int4 saves 42 MB and ~3 ms per backbone call (one thread) but costs
 # waypoint p99 0.29 m and perplexity +12.5%; the encoder's ~0.7 s per frame dominates both.
 DEFAULT_MIX = "int8"
 MIXES["default"] = dict(MIXES[DEFAULT_MIX])
+DEFAULT_SPEC = "default"          # the --precision spec that names it
 
 
 class PrecisionError(ValueError):
     """A precision spec that names an unknown mix, stage or precision (one line)."""
 
 
-def parse_precision(spec: str | None) -> dict[str, str]:
+def as_precision(value: str, stage: str | None = None) -> Precision:
+    """'int8' -> Precision.INT8 (PrecisionError naming the stage when unknown)."""
+    try:
+        return Precision(value)
+    except ValueError:
+        where = f" for {stage}" if stage else ""
+        raise PrecisionError(f"unknown precision {value!r}{where}; known: "
+                             f"{', '.join(PRECISIONS)}") from None
+
+
+def resolve_precision(mapping: dict[str, str], base: dict[str, str] | None = None
+                      ) -> dict[str, Precision]:
+    """{stage: precision} for every stage: `mapping` over `base` (default: the default mix)."""
+    unknown = sorted(set(mapping) - set(STAGES))
+    if unknown:
+        raise PrecisionError(f"unknown stage {unknown[0]!r} in the precision; stages: "
+                             f"{', '.join(STAGES)}")
+    merged = {**(MIXES["default"] if base is None else base), **mapping}
+    return {s: as_precision(merged[s], s) for s in STAGES}
+
+
+def parse_precision(spec: str | None) -> dict[str, Precision]:
     """'int8' | 'default,backbone=int4' | 'encoder=int8,reason=int4' -> {stage: precision}.
 
     Stages not named take the first item's mix, or the default mix.
     """
-    items = [s.strip() for s in (spec or "default").split(",") if s.strip()]
+    items = [s.strip() for s in (spec or DEFAULT_SPEC).split(",") if s.strip()]
     base = MIXES["default"]
     if items and "=" not in items[0]:
         if items[0] not in MIXES:
             raise PrecisionError(f"unknown precision mix {items[0]!r}; known: {', '.join(MIXES)}")
         base = MIXES[items.pop(0)]
-    out = dict(base)
+    named = {}
     for item in items:
         stage, sep, prec = item.partition("=")
         if not sep or stage not in STAGES:
             raise PrecisionError(f"bad precision item {item!r}: use STAGE=PRECISION with STAGE "
                                  f"one of {', '.join(STAGES)}")
-        if prec not in PRECISIONS:
-            raise PrecisionError(f"unknown precision {prec!r} for {stage}; known: "
-                                 f"{', '.join(PRECISIONS)}")
-        out[stage] = prec
-    return out
+        named[stage] = as_precision(prec, stage)
+    return resolve_precision(named, base)
 
 
 @dataclass(frozen=True)
@@ -125,6 +147,10 @@ class WeightOnly:
             out["k_permuted"] = {"seed": self.seed, "gather": "one per MatMul input tensor"}
         return out
 
+    def apply(self, model: onnx.ModelProto, ctx: QuantContext,
+              workdir: Path) -> tuple[onnx.ModelProto, dict]:
+        return apply_weight_only(model, self), self.settings()
+
 
 # 7-bit weights in the u8 x s8 int8 passes. x86 CPUs without VNNI (AVX2, AVX-512F alone)
 # multiply u8 x s8 with VPMADDUBSW, whose int16 pair sums saturate at full-range weights:
@@ -153,6 +179,11 @@ class StaticInt8:
                 "activations": self.activation_type, "weights": self.weight_type,
                 "per_channel": self.per_channel, "reduce_range": self.reduce_range}
 
+    def apply(self, model: onnx.ModelProto, ctx: QuantContext,
+              workdir: Path) -> tuple[onnx.ModelProto, dict]:
+        model, n_frames = apply_static_int8(model, self, ctx, workdir)
+        return model, self.settings(n_frames)
+
 
 @dataclass(frozen=True)
 class DynamicInt8:
@@ -167,6 +198,10 @@ class DynamicInt8:
                 "weights": "QInt8", "per_channel": self.per_channel,
                 "reduce_range": self.reduce_range,
                 "matmul_const_b_only": True}
+
+    def apply(self, model: onnx.ModelProto, ctx: QuantContext,
+              workdir: Path) -> tuple[onnx.ModelProto, dict]:
+        return apply_dynamic_int8(model, self, workdir), self.settings()
 
 
 @dataclass
@@ -359,30 +394,40 @@ def apply_static_int8(model: onnx.ModelProto, cfg: StaticInt8, ctx: QuantContext
 
 # ----------------------------------------------------------------------------- recipes
 
+class Pass(Protocol):
+    """One quantization pass (WeightOnly, StaticInt8, DynamicInt8): a frozen dataclass of
+    settings whose `apply` rewrites the graph (scratch files in `workdir`) and returns it
+    with the settings the manifest records."""
+
+    def apply(self, model: onnx.ModelProto, ctx: QuantContext,
+              workdir: Path) -> tuple[onnx.ModelProto, dict]: ...
+
+
 @dataclass(frozen=True)
 class Recipe:
-    """An ordered list of passes; `run` applies them and returns (graph, settings)."""
-    passes: tuple[object, ...]
+    """An ordered list of passes; `apply` runs them and returns (graph, settings).
+    No passes: the graph stays fp32 (settings still list its fp32 weights)."""
+    passes: tuple[Pass, ...] = ()
 
-    def run(self, model: onnx.ModelProto, ctx: QuantContext) -> tuple[onnx.ModelProto, dict]:
+    def apply(self, model: onnx.ModelProto, ctx: QuantContext) -> tuple[onnx.ModelProto, dict]:
         steps = []
-        with tempfile.TemporaryDirectory(dir=ctx.workdir) as tmp:
-            for i, p in enumerate(self.passes):
-                work = Path(tmp) / f"pass{i}"
-                work.mkdir()
-                if isinstance(p, StaticInt8):
-                    model, n = apply_static_int8(model, p, ctx, work)
-                    steps.append(p.settings(n))
-                elif isinstance(p, DynamicInt8):
-                    model = apply_dynamic_int8(model, p, work)
-                    steps.append(p.settings())
-                elif isinstance(p, WeightOnly):
-                    model = apply_weight_only(model, p)
-                    steps.append(p.settings())
-                else:
-                    raise TypeError(f"unknown pass {p!r}")
-                ctx.log(f"{type(p).__name__} done")
+        if self.passes:
+            with tempfile.TemporaryDirectory(dir=ctx.workdir) as tmp:
+                for i, p in enumerate(self.passes):
+                    work = Path(tmp) / f"pass{i}"
+                    work.mkdir()
+                    model, settings = p.apply(model, ctx, work)
+                    steps.append(settings)
+                    ctx.log(f"{type(p).__name__} done")
         return model, {"passes": steps, "fp32_weights": float_weights(model)}
+
+    def with_options(self, **changes) -> "Recipe":
+        """The same passes with `changes` set on those that have such a field, e.g.
+        `with_options(permute_k=False)`: the int4 recipes with blocks on the checkpoint's."""
+        def change(p):
+            own = {f.name for f in fields(p)}
+            return replace(p, **{k: v for k, v in changes.items() if k in own})
+        return Recipe(tuple(change(p) for p in self.passes))
 
 
 # Names of the backbone's down projections (quantize.export names weights after modules).
@@ -390,22 +435,34 @@ DOWN_PROJ = r".*\.mlp\.down_proj\.weight_t"
 INT8_WO = WeightOnly(bits=8, block_size=32, symmetric=False)
 INT4_WO = WeightOnly(bits=4, block_size=32, symmetric=False, permute_k=True)
 
-RECIPES: dict[tuple[str, str], Recipe] = {
-    ("encoder", "int8"): Recipe((StaticInt8(), DynamicInt8())),
-    ("encoder", "int4"): Recipe((StaticInt8(), WeightOnly(bits=4, block_size=32, gather=True))),
+RECIPES: dict[tuple[str, Precision], Recipe] = {
+    ("encoder", INT8): Recipe((StaticInt8(), DynamicInt8())),
+    ("encoder", INT4): Recipe((StaticInt8(), WeightOnly(bits=4, block_size=32, gather=True))),
     # int8: 8-bit weight-only, asymmetric blocks of 32 (smol perplexity -0.1%; symmetric
     # +1.0%; dynamic int8 MatMulInteger +16%: per-tensor activation scales meet SmolLM2's
     # outlier channels).
-    ("backbone", "int8"): Recipe((INT8_WO,)),
+    ("backbone", INT8): Recipe((INT8_WO,)),
     # int4: 4-bit, K permuted, blocks of 32; the down projections (a quarter of the weights,
     # the most sensitive) stay 8-bit.
-    ("backbone", "int4"): Recipe((replace(INT4_WO, exclude=(DOWN_PROJ,)), INT8_WO)),
-    ("plan_heads", "int8"): Recipe((INT8_WO,)),
-    ("plan_heads", "int4"): Recipe((WeightOnly(bits=4, block_size=32, symmetric=False),)),
-    ("reason", "int8"): Recipe((INT8_WO,)),
+    ("backbone", INT4): Recipe((replace(INT4_WO, exclude=(DOWN_PROJ,)), INT8_WO)),
+    ("plan_heads", INT8): Recipe((INT8_WO,)),
+    ("plan_heads", INT4): Recipe((WeightOnly(bits=4, block_size=32, symmetric=False),)),
+    ("reason", INT8): Recipe((INT8_WO,)),
     # The tied vocabulary projection decides every token: 8-bit in the int4 recipe too.
-    ("reason", "int4"): Recipe((replace(INT4_WO, exclude=("vocab_t",)), INT8_WO)),
+    ("reason", INT4): Recipe((replace(INT4_WO, exclude=("vocab_t",)), INT8_WO)),
 }
+# fp32: no pass (the fp32 graph as exported, folded and fused).
+KEEP_FP32 = Recipe(())
+RECIPE_TABLE: dict[tuple[str, Precision], Recipe] = {
+    **{(s, FP32): KEEP_FP32 for s in STAGES}, **RECIPES}
+
+
+def recipe_for(stage: str, precision: str) -> Recipe:
+    """The table's recipe for (stage, precision); PrecisionError when there is none."""
+    key = (stage, as_precision(precision))
+    if key not in RECIPE_TABLE:
+        raise PrecisionError(f"no {precision} recipe for stage {stage}")
+    return RECIPE_TABLE[key]
 
 
 def quantize_stage(stage: str, precision: str, src: Path, dst: Path,
@@ -413,19 +470,13 @@ def quantize_stage(stage: str, precision: str, src: Path, dst: Path,
                    recipe: Recipe | None = None) -> dict:
     """fp32 graph at src -> graph at dst in `precision`; returns the recorded settings.
 
-    fp32 copies the graph. `recipe` overrides the table (measurements, tests).
+    The recipe is the table's (fp32: no pass, the graph is copied); `recipe` overrides it
+    (measurements, tests).
     """
-    ctx = ctx or QuantContext()
-    if precision not in PRECISIONS:
-        raise PrecisionError(f"unknown precision {precision!r}; known: {', '.join(PRECISIONS)}")
+    precision = as_precision(precision)
+    recipe = recipe or recipe_for(stage, precision)
     model = _load(src)
-    if precision == "fp32" and recipe is None:
-        save_model(model, dst)
-        return {"passes": [], "fp32_weights": float_weights(model)}
-    recipe = recipe or RECIPES.get((stage, precision))
-    if recipe is None:
-        raise PrecisionError(f"no {precision} recipe for stage {stage}")
     with quiet_logs():
-        model, settings = recipe.run(model, ctx)
+        model, settings = recipe.apply(model, ctx or QuantContext())
     save_model(model, dst)
     return settings
