@@ -5,6 +5,9 @@ Opset 18 (ScatterElements with reduction="max" for the pillar max). Two exporter
 are told the table's names and dynamic axis "T", and the saved graph's I/O is rewritten
 to the table's exact shapes (fixed dims as ints, "T" as the symbol), so the manifest and
 the graph say the same thing whichever exporter ran.
+
+torch is imported by the functions that export, so the graph helpers here (save_model,
+quiet_logs, check_stage) and the modules that use them load without it.
 """
 from __future__ import annotations
 
@@ -12,17 +15,21 @@ import ast
 import contextlib
 import io
 import logging
+import tempfile
 import warnings
 from collections import Counter
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import onnx
-import torch
 
 from quantize.fold import fold_batchnorm
 from quantize.fuse import fuse_attention
 from edge.contract import StageSpec
+
+if TYPE_CHECKING:
+    import torch
 
 OPSET = 18
 EXPORTERS = ("dynamo", "legacy")
@@ -33,10 +40,12 @@ class ExportError(RuntimeError):
 
 
 def _torch_args(spec: StageSpec, feeds: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
+    import torch
     return tuple(torch.from_numpy(np.ascontiguousarray(feeds[t.name])) for t in spec.inputs)
 
 
 def _dynamic_shapes(spec: StageSpec) -> dict:
+    import torch
     dims = {sym: torch.export.Dim(sym, min=lo, max=hi) for sym, (lo, hi) in spec.dynamic.items()}
     return {t.name: ({i: dims[d] for i, d in enumerate(t.shape) if isinstance(d, str)} or None)
             for t in spec.inputs}
@@ -86,48 +95,66 @@ def declare_io(model: onnx.ModelProto, spec: StageSpec) -> None:
                     d.dim_param = want
 
 
-def export_stage(module: torch.nn.Module, spec: StageSpec, feeds: dict[str, np.ndarray],
-                 path: Path, exporter: str = "dynamo") -> Path:
-    """Export `module` (a quantize.stages wrapper) at fp32 to `path`; returns path.
+def export_graph(module: torch.nn.Module, spec: StageSpec, feeds: dict[str, np.ndarray],
+                 exporter: str = "dynamo") -> onnx.ModelProto:
+    """Export `module` (a quantize.stages wrapper) at fp32: the graph with the table's I/O
+    (declare_io) and nodes and weights named after modules, not yet folded or fused.
 
     feeds: example inputs by table name (a dynamic T must be > 1: torch.export
-    specialises size-1 dimensions). Large initializers go to `<path>.data`.
+    specialises size-1 dimensions).
     """
+    import torch
     if exporter not in EXPORTERS:
         raise ExportError(f"unknown exporter {exporter!r}; known: {', '.join(EXPORTERS)}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     args = _torch_args(spec, feeds)
     names = dict(input_names=[t.name for t in spec.inputs],
                  output_names=[t.name for t in spec.outputs], opset_version=OPSET)
     log = io.StringIO()
     try:
         with torch.no_grad(), warnings.catch_warnings(), contextlib.redirect_stdout(log), \
-                quiet_logs():
+                quiet_logs(), tempfile.TemporaryDirectory(prefix="dsdrive-export-") as tmp:
             warnings.simplefilter("ignore")
             if exporter == "dynamo":
                 program = torch.onnx.export(module, args, dynamo=True, optimize=True,
                                             dynamic_shapes=_dynamic_shapes(spec), **names)
                 model = program.model_proto
-            else:
-                torch.onnx.export(module, args, str(path), dynamo=False, do_constant_folding=True,
+            else:                       # TorchScript writes a file (> 2 GB: external data)
+                path = str(Path(tmp) / spec.file)
+                torch.onnx.export(module, args, path, dynamo=False, do_constant_folding=True,
                                   dynamic_axes=_dynamic_axes(spec), **names)
-                model = onnx.load(str(path))
+                model = onnx.load(path)
     except Exception as e:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise ExportError(f"{spec.name}: {exporter} export failed: {first[:300]}") from e
     declare_io(model, spec)
     name_after_modules(model)
-    # Both rewrites are recorded in the graph's metadata: inspect and the tests see them.
-    for key, count in (("dsdrive.folded_batchnorm", fold_batchnorm(model)),
-                       ("dsdrive.fused_attention", fuse_attention(model))):
+    model.producer_name = f"dsdrive-edge quantize ({exporter} exporter)"
+    return model
+
+
+def fold_and_fuse(model: onnx.ModelProto) -> dict[str, int]:
+    """Rewrite an exported graph in place: BatchNorm folded into its Conv (quantize.fold),
+    unmasked attention fused (quantize.fuse). Both counts go into the graph's metadata
+    (`dsdrive.folded_batchnorm`, `dsdrive.fused_attention`): inspect and the tests see
+    them. Returns {metadata key: count}."""
+    counts = {"dsdrive.folded_batchnorm": fold_batchnorm(model),
+              "dsdrive.fused_attention": fuse_attention(model)}
+    for key, count in counts.items():
         if count:
             prop = model.metadata_props.add()
             prop.key, prop.value = key, str(count)
-    model.producer_name = f"dsdrive-edge quantize ({exporter} exporter)"
+    return counts
+
+
+def export_stage(module: torch.nn.Module, spec: StageSpec, feeds: dict[str, np.ndarray],
+                 path: Path, exporter: str = "dynamo") -> Path:
+    """export_graph, then fold_and_fuse, saved at `path` (large initializers in
+    `<path>.data`) and checked; returns path. The graph every precision starts from."""
+    model = export_graph(module, spec, feeds, exporter)
+    fold_and_fuse(model)
     save_model(model, path)
-    onnx.checker.check_model(str(path), full_check=True)
-    return path
+    check_stage(path)
+    return Path(path)
 
 
 @contextlib.contextmanager
