@@ -7,7 +7,6 @@ next to its final place and renamed into it, so a crash never leaves a half bund
 """
 from __future__ import annotations
 
-
 import datetime as _dt
 import json
 import os
@@ -104,12 +103,12 @@ def save_stage(model: onnx.ModelProto, path: Path) -> list[str]:
     return [path.name, data_name]
 
 
-def _jsonable(obj):
+def jsonable(obj):
     """numpy scalars and tuples in reports -> plain JSON."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.generic):
         obj = obj.item()
     if isinstance(obj, float) and not np.isfinite(obj):     # JSON has no inf / nan
@@ -150,6 +149,30 @@ def is_our_bundle(path: Path) -> bool:
     return True
 
 
+def check_dir(path: Path, flag: str, is_ours, not_ours: str) -> None:
+    """Raise BundleWriteError ("{flag} {path}: ...") unless `path` can be written without
+    losing anything: a path that does not exist yet under a writable directory (parents
+    are created), an empty directory, or a directory is_ours(path) accepts. Refused: a
+    file, a symlink, any other directory (never deleted or overwritten; `not_ours` says
+    why), a place that cannot be written."""
+    path = Path(path)
+    if path.is_symlink():
+        raise BundleWriteError(f"{flag} {path}: is a symlink; give the directory itself")
+    if path.exists():
+        if not path.is_dir():
+            raise BundleWriteError(f"{flag} {path}: exists and is not a directory")
+        if any(path.iterdir()) and not is_ours(path):
+            raise BundleWriteError(f"{flag} {path}: {not_ours}")
+    base = _nearest_existing(path.parent if path.parent != path else path)
+    if not base.is_dir():
+        raise BundleWriteError(f"{flag} {path}: {base} is not a directory")
+    try:                                # a real probe: os.access says yes to root
+        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
+    except OSError as e:
+        raise BundleWriteError(f"{flag} {path}: cannot write in {base} "
+                               f"({e.strerror or e})") from None
+
+
 def check_out_dir(out_dir: Path) -> None:
     """Raise BundleWriteError unless a bundle can go to out_dir without losing anything.
 
@@ -158,24 +181,9 @@ def check_out_dir(out_dir: Path) -> None:
     file, a symlink, any other directory (never deleted or overwritten), a place that
     cannot be written. Called by `quantize` before any work and again before the swap.
     """
-    out_dir = Path(out_dir)
-    if out_dir.is_symlink():
-        raise BundleWriteError(f"--out {out_dir}: is a symlink; give the directory itself")
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise BundleWriteError(f"--out {out_dir}: exists and is not a directory")
-        if any(out_dir.iterdir()) and not is_our_bundle(out_dir):
-            raise BundleWriteError(f"--out {out_dir}: exists and is not a bundle written by "
-                                   f"dsdrive-edge (refusing to replace it; give a new or "
-                                   f"empty directory)")
-    base = _nearest_existing(out_dir.parent if out_dir.parent != out_dir else out_dir)
-    if not base.is_dir():
-        raise BundleWriteError(f"--out {out_dir}: {base} is not a directory")
-    try:                                # a real probe: os.access says yes to root
-        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
-    except OSError as e:
-        raise BundleWriteError(f"--out {out_dir}: cannot write in {base} "
-                               f"({e.strerror or e})") from None
+    check_dir(out_dir, "--out", is_our_bundle,
+              "exists and is not a bundle written by dsdrive-edge (refusing to replace it; "
+              "give a new or empty directory)")
 
 
 def swap_in(new: Path, out_dir: Path) -> None:
@@ -203,18 +211,10 @@ def swap_in(new: Path, out_dir: Path) -> None:
     shutil.rmtree(old)                  # checked above: only files of our manifest
 
 
-def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArtifact],
-                 embed_tokens: np.ndarray, tokenizer, golden: dict[str, np.ndarray],
-                 golden_tolerance: dict[str, float], weights: dict[str, str],
-                 accuracy: dict, overwrite: bool = True) -> Path:
-    """Write the bundle into out_dir (an old bundle of ours there is replaced whole when
-    overwrite; anything else there is refused, see check_out_dir). Returns out_dir.
-
-    tokenizer: an object with `save(path)` (edge.tokenizer.Tokenizer) or the path of a
-    tokenizer.json to copy. golden: {"{stage}.in.{name}" | "{stage}.out.{name}": array}.
-    embed_tokens [V, D]: fp32 when every stage is fp32, else stored as fp16.
-    """
-    out_dir = Path(out_dir)
+def _check_inputs(out_dir: Path, cfg: ModelConfig, stages: dict[str, StageArtifact],
+                  embed_tokens: np.ndarray, golden_tolerance: dict[str, float],
+                  overwrite: bool) -> dict[str, StageSpec]:
+    """Everything write_bundle can refuse before writing a byte; returns the stage table."""
     if set(stages) != set(STAGES):
         raise BundleWriteError(f"stages {sorted(stages)} are not {list(STAGES)}")
     if out_dir.exists() and not overwrite:
@@ -228,36 +228,65 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
     vocab, dim = cfg.backbone.vocab_size, cfg.backbone.dim
     if tuple(embed_tokens.shape) != (vocab, dim):
         raise BundleWriteError(f"embed_tokens shape {embed_tokens.shape} is not ({vocab}, {dim})")
-
     check_out_dir(out_dir)
+    return specs
+
+
+def _write_files(tmp: Path, specs: dict[str, StageSpec], stages: dict[str, StageArtifact],
+                 embed_tokens: np.ndarray, tokenizer, golden: dict[str, np.ndarray]
+                 ) -> tuple[dict, np.ndarray]:
+    """Stage graphs, token table, tokenizer and golden set into tmp; returns the
+    manifest's `stages` and the table as stored."""
+    manifest_stages = {}
+    for name in STAGES:
+        art, spec = stages[name], specs[name]
+        save_stage(load_stage_model(art.model), tmp / spec.file)
+        manifest_stages[name] = {"file": spec.file, "precision": art.precision,
+                                 "quantization": jsonable(art.quantization),
+                                 **spec.io_dict()}
+    all_fp32 = all(stages[n].precision == "fp32" for n in STAGES)
+    table = np.ascontiguousarray(embed_tokens, dtype=np.float32 if all_fp32 else np.float16)
+    np.save(tmp / EMBEDDINGS, table)
+    if hasattr(tokenizer, "save"):
+        tokenizer.save(tmp / TOKENIZER)
+    else:
+        shutil.copyfile(tokenizer, tmp / TOKENIZER)
+    np.savez_compressed(tmp / GOLDEN, **{k: np.asarray(v) for k, v in golden.items()})
+    return manifest_stages, table
+
+
+def file_table(root: Path) -> dict[str, dict]:
+    """{relative path: {sha256, bytes}} of every file under root, made world-readable."""
+    files = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            p.chmod(0o644)              # onnx writes external data 0600
+            files[p.relative_to(root).as_posix()] = {"sha256": sha256_file(p),
+                                                     "bytes": p.stat().st_size}
+    return files
+
+
+def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArtifact],
+                 embed_tokens: np.ndarray, tokenizer, golden: dict[str, np.ndarray],
+                 golden_tolerance: dict[str, float], weights: dict[str, str],
+                 accuracy: dict, overwrite: bool = True) -> Path:
+    """Write the bundle into out_dir (an old bundle of ours there is replaced whole when
+    overwrite; anything else there is refused, see check_out_dir). Returns out_dir.
+
+    tokenizer: an object with `save(path)` (edge.tokenizer.Tokenizer) or the path of a
+    tokenizer.json to copy. golden: {"{stage}.in.{name}" | "{stage}.out.{name}": array}.
+    embed_tokens [V, D]: fp32 when every stage is fp32, else stored as fp16.
+    """
+    out_dir = Path(out_dir)
+    specs = _check_inputs(out_dir, cfg, stages, embed_tokens, golden_tolerance, overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     # Beside its final place (same file system, so the swap is a rename), under a name
     # no one else uses: nothing that was there is touched.
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     tmp.chmod(0o777 & ~_umask())        # mkdtemp makes it 0700; a bundle is as mkdir makes it
     try:
-        manifest_stages = {}
-        for name in STAGES:
-            art, spec = stages[name], specs[name]
-            save_stage(load_stage_model(art.model), tmp / spec.file)
-            manifest_stages[name] = {"file": spec.file, "precision": art.precision,
-                                     "quantization": _jsonable(art.quantization),
-                                     **spec.io_dict()}
-        all_fp32 = all(stages[n].precision == "fp32" for n in STAGES)
-        table = np.ascontiguousarray(embed_tokens, dtype=np.float32 if all_fp32 else np.float16)
-        np.save(tmp / EMBEDDINGS, table)
-        if hasattr(tokenizer, "save"):
-            tokenizer.save(tmp / TOKENIZER)
-        else:
-            shutil.copyfile(tokenizer, tmp / TOKENIZER)
-        np.savez_compressed(tmp / GOLDEN, **{k: np.asarray(v) for k, v in golden.items()})
-
-        files = {}
-        for p in sorted(tmp.rglob("*")):
-            if p.is_file():
-                p.chmod(0o644)              # onnx writes external data 0600
-                files[p.relative_to(tmp).as_posix()] = {"sha256": sha256_file(p),
-                                                        "bytes": p.stat().st_size}
+        manifest_stages, table = _write_files(tmp, specs, stages, embed_tokens, tokenizer,
+                                              golden)
         manifest = {
             "format": FORMAT,
             "version": VERSION,
@@ -270,10 +299,10 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
             "tokenizer": TOKENIZER,
             "golden": {"file": GOLDEN,
                        "tolerance": {n: float(golden_tolerance[n]) for n in STAGES}},
-            "files": files,
+            "files": file_table(tmp),
             "versions": versions(),
             "weights": dict(weights),
-            "accuracy": _jsonable(accuracy),
+            "accuracy": jsonable(accuracy),
         }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
         swap_in(tmp, out_dir)
