@@ -1,7 +1,7 @@
 """`dsdrive-edge quantize`: export the model in stages, quantize, report, write a bundle.
 
 Exit codes: 0 written and verified; 2 a usage error (bad preset / precision / weights / --out
-/ a number out of range), refused before any work;
+/ --workdir / a number out of range), refused before any work;
 1 quantize could not make the bundle (export, accuracy over --max-waypoint-error, write).
 """
 from __future__ import annotations
@@ -22,32 +22,43 @@ MAX_FRAMES_ARG = 10_000        # --eval-frames / --eval-instructions / --calib-f
 
 
 def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
+    from edge.config import PRESETS
+    from quantize.pipeline import QuantizeOptions as Q
+    from quantize.precision import DEFAULT_SPEC
     p = subparsers.add_parser("quantize", help="export + quantize the model into a bundle",
                               description=DESCRIPTION)
-    p.add_argument("--preset", default="smol", help="tiny | smol | llama-1b (default: smol)")
+    p.add_argument("--preset", default=Q.preset,
+                   help=f"{' | '.join(PRESETS)} (default: {Q.preset})")
     p.add_argument("--weights", action="append", default=[], metavar="PART=SOURCE",
                    help="weight source per part (repeatable): backbone=smollm2|FILE.gguf|HF_DIR, "
                         "vision=FILE, lmdrive=FILE, reasoning=FILE (default: the preset's)")
-    p.add_argument("--precision", default="default", metavar="SPEC", help=PRECISION_HELP)
-    p.add_argument("--out", metavar="DIR", help="bundle directory (default: the default bundle "
-                                                "for smol, bundles/<preset>-<mix> otherwise)")
+    p.add_argument("--precision", default=DEFAULT_SPEC, metavar="SPEC", help=PRECISION_HELP)
+    p.add_argument("--out", metavar="DIR", help=f"bundle directory (default: the default bundle "
+                                                f"for {Q.preset}, bundles/<preset>-<mix> "
+                                                f"otherwise)")
+    p.add_argument("--workdir", metavar="DIR",
+                   help="keep every stage's outputs here (fp32/, fused/ and quantized/ graphs, "
+                        "report.json) so a failing stage can be opened (default: a temporary "
+                        "directory, removed)")
     p.add_argument("--max-waypoint-error", type=float, metavar="METRES",
                    help="fail (and write nothing) when the waypoint error p99 exceeds this")
-    p.add_argument("--eval-frames", type=int, default=8, metavar="N",
-                   help="evaluation frames per instruction (default: 8)")
-    p.add_argument("--eval-instructions", type=int, default=6, metavar="N",
-                   help="evaluation instructions (default: 6)")
-    p.add_argument("--calib-frames", type=int, default=16, metavar="N",
-                   help="static int8 calibration frames (default: 16)")
+    p.add_argument("--eval-frames", type=int, default=Q.eval_frames, metavar="N",
+                   help=f"evaluation frames per instruction (default: {Q.eval_frames})")
+    p.add_argument("--eval-instructions", type=int, default=Q.eval_episodes, metavar="N",
+                   help=f"evaluation instructions (default: {Q.eval_episodes})")
+    p.add_argument("--calib-frames", type=int, default=Q.calib_frames, metavar="N",
+                   help=f"static int8 calibration frames (default: {Q.calib_frames})")
     p.add_argument("--quiet", action="store_true", help="print the summary only")
     return p
 
 
 def _out_dir(args, preset: str) -> Path:
+    from edge.config import DEFAULT_PRESET
     from edge.paths import default_bundle_dir, home
+    from quantize.precision import DEFAULT_SPEC
     if args.out:
         return Path(args.out)
-    if preset == "smol" and args.precision == "default":
+    if preset == DEFAULT_PRESET and args.precision == DEFAULT_SPEC:
         return default_bundle_dir()
     tag = args.precision.replace(",", "_").replace("=", "-")
     return home() / "bundles" / f"{preset}-{tag}"
@@ -114,48 +125,57 @@ def _method(p: dict) -> str:
     return meth
 
 
-def quantize_main(args) -> int:
+class UsageError(ValueError):
+    """An argument refused before any work (one line; exit 2)."""
+
+
+def _options(args):
+    """QuantizeOptions from the arguments; UsageError when they are refused (before any
+    work: the preset, precision, weights, counts, --out and --workdir)."""
     from edge.config import PRESETS
-    from quantize.precision import PrecisionError, parse_precision
-    err = sys.stderr
+    from edge.model.build import WeightSources
+    from quantize.bundle_writer import BundleWriteError, check_out_dir
+    from quantize.pipeline import QuantizeOptions
+    from quantize.precision import parse_precision
+    from quantize.workdir import check_workdir
     if args.preset not in PRESETS:
-        print(f"dsdrive-edge quantize: unknown preset {args.preset!r}; known: "
-              f"{', '.join(PRESETS)}", file=err)
-        return 2
+        raise UsageError(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}")
     try:
         precision = parse_precision(args.precision)
-    except PrecisionError as e:
-        print(f"dsdrive-edge quantize: {e}", file=err)
-        return 2
-    from edge.model.build import WeightSources
-    try:
         weights = WeightSources.parse(args.weights) if args.weights else None
-    except ValueError as e:
-        print(f"dsdrive-edge quantize: {e}", file=err)
-        return 2
+    except ValueError as e:            # PrecisionError, a bad --weights item
+        raise UsageError(str(e)) from None
     for n, v in (("--eval-frames", args.eval_frames), ("--eval-instructions", args.eval_instructions),
                  ("--calib-frames", args.calib_frames)):
         if not 1 <= v <= MAX_FRAMES_ARG:
             bound = ">= 1" if v < 1 else f"at most {MAX_FRAMES_ARG}"
-            print(f"dsdrive-edge quantize: {n} must be {bound}, got {v}", file=err)
-            return 2
+            raise UsageError(f"{n} must be {bound}, got {v}")
     if args.max_waypoint_error is not None and not 0 <= args.max_waypoint_error <= 1000:
-        print(f"dsdrive-edge quantize: --max-waypoint-error must be a finite number of metres "
-              f"in [0, 1000], got {args.max_waypoint_error}", file=err)
-        return 2
-    from quantize.bundle_writer import BundleWriteError, check_out_dir
-    from quantize.pipeline import QuantizeError, QuantizeOptions, build_bundle
-    from edge.weights.checkpoint import CheckpointError
+        raise UsageError(f"--max-waypoint-error must be a finite number of metres in "
+                         f"[0, 1000], got {args.max_waypoint_error}")
     out = _out_dir(args, args.preset)
+    workdir = Path(args.workdir) if args.workdir else None
     try:
         check_out_dir(out)              # before a minute of export, not after
+        if workdir is not None:
+            check_workdir(workdir, out)
     except BundleWriteError as e:
+        raise UsageError(str(e)) from None
+    return QuantizeOptions(preset=args.preset, weights=weights, precision=precision, out=out,
+                           workdir=workdir, eval_episodes=args.eval_instructions,
+                           eval_frames=args.eval_frames, calib_frames=args.calib_frames,
+                           max_waypoint_error=args.max_waypoint_error)
+
+
+def quantize_main(args) -> int:
+    err = sys.stderr
+    try:
+        opts = _options(args)
+    except UsageError as e:
         print(f"dsdrive-edge quantize: {e}", file=err)
         return 2
-    opts = QuantizeOptions(preset=args.preset, weights=weights, precision=precision, out=out,
-                           eval_episodes=args.eval_instructions, eval_frames=args.eval_frames,
-                           calib_frames=args.calib_frames,
-                           max_waypoint_error=args.max_waypoint_error)
+    from edge.weights.checkpoint import CheckpointError
+    from quantize.pipeline import QuantizeError, build_bundle
     progress = Progress(sys.stdout, args.quiet)
     t0 = time.perf_counter()
     try:

@@ -1,13 +1,20 @@
-"""`quantize` end to end: reference model -> fp32 stage graphs -> chosen precisions ->
-accuracy report -> golden set -> verified bundle.
+"""`quantize` end to end, in named stages, each a function with explicit inputs and outputs:
 
-Library code: raises QuantizeError (one line) and reports progress through a callback;
-cli/quantize_cmd.py prints.
+    build      preset + weights        -> Reference (torch model, provenance, tokenizer)
+    read_data  Reference + counts      -> Data (calibration frames, evaluation data, feeds)
+    export     Reference + Data        -> Fp32Graph per stage  (workdir fp32/, parity)
+    fold_fuse  Fp32Graph               -> Fp32Graph per stage  (workdir fused/, parity)
+    quantize   fused graph + precision -> quantized graph + settings  (workdir quantized/)
+    evaluate   Reference + graphs      -> the accuracy report  (workdir report.json)
+    write      graphs + report         -> the bundle at --out
+    verify     the bundle directory    -> runtime.bundle.Bundle (it loads)
+
+`build_bundle` runs them in that order; quantize.measure reuses build .. fold_fuse and
+evaluate. Library code: raises QuantizeError (one line) and reports progress through a
+callback; cli/quantize_cmd.py prints.
 """
 from __future__ import annotations
 
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -15,10 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.config import ModelConfig, get_preset
-from edge.contract import STAGES, stage_specs
+from edge.config import DEFAULT_PRESET, ModelConfig, get_preset
+from edge.contract import STAGES, Precision, StageSpec, stage_specs
+from quantize.precision import DEFAULT_SPEC, PrecisionError, parse_precision, resolve_precision
+from quantize.workdir import Workdir, WorkdirError, check_workdir
 
 FP32_ATOL = 1e-4          # fp32 graph vs PyTorch, per unit of output scale (max(1, |out|max))
+
+Progress = Callable[[str, str], None]      # (kind: step | done | status, message)
+Status = Callable[[str], None]
 
 
 class QuantizeError(RuntimeError):
@@ -27,17 +39,22 @@ class QuantizeError(RuntimeError):
 
 @dataclass
 class QuantizeOptions:
-    preset: str = "smol"
+    """What `quantize` builds. The defaults are the CLI's (cli/quantize_cmd.py reads them
+    from here): the default preset, the default precision mix, 6 x 8 evaluation frames,
+    16 calibration frames, 64 reasoning tokens compared."""
+    preset: str = DEFAULT_PRESET
     weights: object | None = None            # edge.model.build.WeightSources; None = default
-    precision: dict[str, str] = field(default_factory=dict)   # stage -> fp32|int8|int4
+    # stage -> fp32|int8|int4; stages left out take the default mix (as --precision does)
+    precision: dict[str, str] = field(default_factory=lambda: parse_precision(DEFAULT_SPEC))
     out: Path | None = None
+    workdir: Path | None = None               # keep every stage's outputs here (else a temp dir)
     eval_episodes: int = 6                    # instructions
     eval_frames: int = 8                      # frames per instruction (= steps)
     calib_frames: int = 16                    # encoder static-int8 calibration frames
     reason_tokens: int = 64                   # greedy tokens compared (<= max_new_tokens)
     max_waypoint_error: float | None = None   # m, against the p99 over all horizons
     exporter: str = "dynamo"
-    seed: int = 1
+    seed: int = 1                             # SyntheticSource seed of the evaluation frames
 
 
 @dataclass
@@ -49,6 +66,33 @@ class BuildResult:
     parity: dict[str, float]                  # fp32 graph vs PyTorch, max abs diff
     timings: dict[str, float]                 # step -> s
 
+
+@dataclass
+class Reference:
+    """build's output: the fp32 PyTorch reference and what it was built from."""
+    cfg: ModelConfig
+    model: object                             # edge.model.dsdrive.DSDrive
+    provenance: dict[str, str]                # part -> weight source (the manifest's weights)
+    tokenizer: object                         # edge.tokenizer.Tokenizer
+
+
+@dataclass
+class Data:
+    """read_data's output: SyntheticSource frames for calibration, evaluation and export."""
+    calib: list[dict[str, np.ndarray]]        # encoder inputs, one dict per frame
+    eval: object                              # quantize.report.EvalData
+    feeds: dict[str, dict[str, np.ndarray]]   # stage -> example inputs (export, golden set)
+
+
+@dataclass
+class Fp32Graph:
+    """One stage at fp32 (export's or fold_fuse's output) and its distance from PyTorch."""
+    path: Path
+    torch_out: dict[str, np.ndarray]          # the stage wrapper's outputs on Data.feeds
+    parity: float                             # max |graph - PyTorch| over its outputs
+
+
+# ----------------------------------------------------------------------------- helpers
 
 def load_tokenizer(weights, cfg: ModelConfig):
     """The backbone's tokenizer: from a Hugging Face folder's tokenizer.json, else from the
@@ -77,13 +121,19 @@ def _scale(outs: dict[str, np.ndarray]) -> float:
     return max(1.0, max(float(np.abs(v).max()) for v in outs.values()))
 
 
-def _ort_run(path: Path, spec, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    import onnxruntime as ort
-    so = ort.SessionOptions()
-    so.log_severity_level = 3
-    s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+def _ort_run(path: Path, spec: StageSpec, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    from runtime.stages import FIXED_SHAPE_STAGES, cpu_session
+    s = cpu_session(path, fixed_shapes=spec.name in FIXED_SHAPE_STAGES)
     return dict(zip([t.name for t in spec.outputs],
                     s.run(None, {t.name: feeds[t.name] for t in spec.inputs})))
+
+
+def token_tables(model, precisions: dict[str, str]) -> tuple[np.ndarray, np.ndarray]:
+    """(the fp32 token table [V, D], the table as the bundle stores it: fp32 when every
+    stage is fp32, else fp16)."""
+    table32 = model.llm_model.embed_tokens.weight.detach().numpy()
+    all_fp32 = all(p == Precision.FP32 for p in precisions.values())
+    return table32, (table32 if all_fp32 else table32.astype(np.float16))
 
 
 def golden_set(paths: dict[str, Path], specs, feeds: dict[str, dict], torch_outs: dict[str, dict],
@@ -104,109 +154,227 @@ def golden_set(paths: dict[str, Path], specs, feeds: dict[str, dict], torch_outs
         for k, v in outs.items():
             golden[f"{name}.out.{k}"] = v
         base = FP32_ATOL * _scale(outs)
-        tol[name] = base if precisions[name] == "fp32" else max(base, _max_abs(outs, torch_outs[name]))
+        tol[name] = base if precisions[name] == Precision.FP32 else max(base, _max_abs(outs, torch_outs[name]))
     return golden, tol
 
 
-def build_bundle(opts: QuantizeOptions,
-                 progress: Callable[[str, str], None] = lambda kind, msg: None) -> BuildResult:
-    """Build and write the bundle for opts; returns what was written and measured.
+# ----------------------------------------------------------------------------- the stages
 
-    progress(kind, message): kind "step" starts a step, "done" ends it, "status" is a
-    transient line inside a step.
-    """
+def build(cfg: ModelConfig, weights=None) -> Reference:
+    """The fp32 PyTorch model with its weights (edge.model.build) and its tokenizer."""
     from edge.model.build import build_model
-    from quantize.bundle_writer import BundleWriteError, StageArtifact, write_bundle
-    from quantize.export import export_stage
-    from quantize.precision import QuantContext, quantize_stage
-    from quantize.report import OrtSide, TorchSide, calibration_feeds, compare, eval_data, run_side
-    from quantize.stages import example_inputs, run_torch, stage_modules
+    model, provenance = build_model(cfg, weights)
+    return Reference(cfg, model, provenance, load_tokenizer(weights, cfg))
 
+
+def read_data(ref: Reference, calib_frames: int, eval_episodes: int, eval_frames: int,
+              seed: int = 1) -> Data:
+    """Calibration frames, evaluation episodes and each stage's example inputs (from the
+    first calibration frame)."""
+    from quantize.report import calibration_feeds, eval_data
+    from quantize.stages import example_inputs
+    calib = calibration_feeds(ref.cfg, ref.tokenizer, calib_frames)
+    data = eval_data(ref.cfg, ref.tokenizer, eval_episodes, eval_frames, seed=seed)
+    first = calib[0]
+    feeds = example_inputs(ref.model, {k: v for k, v in first.items()
+                                       if not k.startswith("instruction")},
+                           first["instruction_ids"], first["instruction_mask"],
+                           bos_id=ref.tokenizer.bos_id)
+    return Data(calib, data, feeds)
+
+
+def _checked(name: str, what: str, path: Path, spec: StageSpec, feeds: dict[str, np.ndarray],
+             torch_out: dict[str, np.ndarray]) -> Fp32Graph:
+    """The graph at path against PyTorch's outputs; QuantizeError past FP32_ATOL."""
+    parity = _max_abs(_ort_run(path, spec, feeds), torch_out)
+    if parity > FP32_ATOL * _scale(torch_out):
+        raise QuantizeError(f"{name}: {what} differs from PyTorch by {parity:.2e} "
+                            f"(> {FP32_ATOL:g} x output scale)")
+    return Fp32Graph(path, torch_out, parity)
+
+
+def export(name: str, ref: Reference, data: Data, dst: Path, exporter: str) -> Fp32Graph:
+    """Stage `name` exported at fp32 to dst (as exported: I/O declared, nodes named),
+    checked (onnx.checker) and held to PyTorch within FP32_ATOL x output scale."""
+    from quantize.export import ExportError, check_stage, export_graph, save_model
+    from quantize.stages import STAGE_MODULES, run_torch
+    spec, feeds = stage_specs(ref.cfg)[name], data.feeds[name]
+    module = STAGE_MODULES[name](ref.model).eval()
+    try:
+        save_model(export_graph(module, spec, feeds, exporter), dst)
+    except ExportError as e:
+        raise QuantizeError(str(e)) from e
+    check_stage(dst)
+    return _checked(name, "fp32 graph", dst, spec, feeds, run_torch(module, spec, feeds))
+
+
+def fold_fuse(name: str, cfg: ModelConfig, src: Fp32Graph, data: Data, dst: Path) -> Fp32Graph:
+    """src's graph with BatchNorm folded and attention fused (quantize.export.fold_and_fuse)
+    at dst, checked and held to PyTorch again: what every precision starts from."""
+    import onnx
+    from quantize.export import check_stage, fold_and_fuse, save_model
+    model = onnx.load(str(src.path))
+    fold_and_fuse(model)
+    save_model(model, dst)
+    check_stage(dst)
+    return _checked(name, "fp32 graph (folded and fused)", dst, stage_specs(cfg)[name],
+                    data.feeds[name], src.torch_out)
+
+
+def quantize(name: str, precision: str, src: Path, dst: Path, data: Data, scratch: Path,
+             status: Status = lambda m: None) -> dict:
+    """src (fp32) -> dst in `precision` through the stage's recipe; returns its settings."""
+    from quantize.precision import QuantContext, quantize_stage
+    ctx = QuantContext(calibration=lambda: iter(data.calib), workdir=scratch, log=status)
+    return quantize_stage(name, precision, src, dst, ctx)
+
+
+def reference_results(ref: Reference, data: Data, reason_tokens: int,
+                      status: Status = lambda m: None):
+    """The PyTorch side of the accuracy report over the evaluation data (SideResults)."""
+    from quantize.report import TorchSide, run_side
+    return run_side(TorchSide(ref.model), data.eval, _n_tokens(ref.cfg, reason_tokens), status)
+
+
+def evaluate(ref: Reference, data: Data, ref_results, paths: dict[str, Path],
+             precisions: dict[str, str], reason_tokens: int, label: str = "bundle",
+             status: Status = lambda m: None) -> dict:
+    """The accuracy report of the stage graphs at `paths` against reference_results."""
+    from quantize.report import OrtSide, compare, run_side
+    table32, table = token_tables(ref.model, precisions)
+    side = OrtSide(paths, ref.cfg, table, label=label)
+    cand = run_side(side, data.eval, _n_tokens(ref.cfg, reason_tokens), status)
+    return compare(ref_results, cand, data.eval, ref.cfg, table32, side)
+
+
+def _n_tokens(cfg: ModelConfig, reason_tokens: int) -> int:
+    return min(reason_tokens, cfg.reasoning.max_new_tokens)
+
+
+def check_accuracy(report: dict, max_waypoint_error: float | None) -> None:
+    """QuantizeError when the waypoint error p99 exceeds the bound (no bundle written)."""
+    p99 = report["waypoint_error_m"]["all"]["p99"]
+    if max_waypoint_error is not None and p99 > max_waypoint_error:
+        raise QuantizeError(f"waypoint error p99 {p99:.4f} m exceeds --max-waypoint-error "
+                            f"{max_waypoint_error:g} m; no bundle written (try a "
+                            f"higher precision, e.g. --precision int8 or fp32)")
+
+
+def write(out: Path, ref: Reference, data: Data, paths: dict[str, Path],
+          precisions: dict[str, str], settings: dict[str, dict],
+          torch_outs: dict[str, dict], report: dict) -> None:
+    """The bundle at out: graphs, token table, tokenizer, golden set, manifest."""
+    from quantize.bundle_writer import BundleWriteError, StageArtifact, write_bundle
+    golden, tol = golden_set(paths, stage_specs(ref.cfg), data.feeds, torch_outs, precisions)
+    arts = {n: StageArtifact(paths[n], precisions[n], settings[n]) for n in STAGES}
+    try:
+        write_bundle(Path(out), cfg=ref.cfg, stages=arts,
+                     embed_tokens=token_tables(ref.model, precisions)[1],
+                     tokenizer=ref.tokenizer, golden=golden, golden_tolerance=tol,
+                     weights=ref.provenance, accuracy=report)
+    except (BundleWriteError, OSError) as e:
+        raise QuantizeError(f"writing the bundle to {out}: {e}") from None
+
+
+def verify(out: Path):
+    """The written bundle through the runtime's loader (hashes, I/O tables, versions)."""
+    from runtime.bundle import BundleError, load_bundle
+    try:
+        return load_bundle(Path(out))
+    except BundleError as e:
+        raise QuantizeError(f"the written bundle does not load: {e}") from None
+
+
+# ----------------------------------------------------------------------------- the sequence
+
+def check_options(opts: QuantizeOptions) -> tuple[ModelConfig, dict[str, Precision]]:
+    """What build_bundle refuses before any work: the preset, the precision, --out and
+    --workdir (the CLI runs the same checks first, for exit code 2)."""
+    from quantize.bundle_writer import BundleWriteError, check_out_dir
     if opts.out is None:
         raise QuantizeError("no output directory given")
     try:
         cfg = get_preset(opts.preset)
-    except ValueError as e:
+        precisions = resolve_precision(opts.precision)
+        check_out_dir(Path(opts.out))
+        if opts.workdir is not None:
+            check_workdir(Path(opts.workdir), Path(opts.out))
+    except (ValueError, PrecisionError, BundleWriteError, WorkdirError) as e:
         raise QuantizeError(str(e)) from None
-    precisions = {s: opts.precision.get(s, "fp32") for s in STAGES}
-    timings: dict[str, float] = {}
-    t_all = time.perf_counter()
+    return cfg, precisions
 
-    def step(name: str, msg: str):
-        progress("step", msg)
-        return _Timer(name, timings, progress)
 
-    with step("model", f"building the {cfg.name} reference model"):
-        model, provenance = build_model(cfg, opts.weights)
-        tokenizer = load_tokenizer(opts.weights, cfg)
-    with step("data", "reading sensor frames (SyntheticSource) for calibration and evaluation"):
-        calib = calibration_feeds(cfg, tokenizer, opts.calib_frames)
-        data = eval_data(cfg, tokenizer, opts.eval_episodes, opts.eval_frames, seed=opts.seed)
-        first = calib[0]
-        feeds = example_inputs(model, {k: v for k, v in first.items()
-                                       if not k.startswith("instruction")},
-                               first["instruction_ids"], first["instruction_mask"],
-                               bos_id=tokenizer.bos_id)
-    specs, modules = stage_specs(cfg), stage_modules(model)
-    work = Path(tempfile.mkdtemp(prefix="dsdrive-quantize-"))
-    try:
-        fp32_paths, final_paths, settings, parity, torch_outs = {}, {}, {}, {}, {}
-        for name in STAGES:
-            with step(f"export.{name}", f"exporting {name} (fp32, {opts.exporter})"):
-                fp32_paths[name] = export_stage(modules[name], specs[name], feeds[name],
-                                                work / "fp32" / specs[name].file, opts.exporter)
-                torch_outs[name] = run_torch(modules[name], specs[name], feeds[name])
-                parity[name] = _max_abs(_ort_run(fp32_paths[name], specs[name], feeds[name]),
-                                        torch_outs[name])
-                if parity[name] > FP32_ATOL * _scale(torch_outs[name]):
-                    raise QuantizeError(f"{name}: fp32 graph differs from PyTorch by "
-                                        f"{parity[name]:.2e} (> {FP32_ATOL:g} x output scale)")
-        for name in STAGES:
-            with step(f"quantize.{name}", f"{name}: {precisions[name]}"):
-                final_paths[name] = work / "final" / specs[name].file
-                final_paths[name].parent.mkdir(parents=True, exist_ok=True)
-                ctx = QuantContext(calibration=lambda: iter(calib), workdir=work,
-                                   log=lambda m: progress("status", m))
-                settings[name] = quantize_stage(name, precisions[name], fp32_paths[name],
-                                                final_paths[name], ctx)
-                settings[name]["exporter"] = opts.exporter
-        all_fp32 = all(p == "fp32" for p in precisions.values())
-        table32 = model.llm_model.embed_tokens.weight.detach().numpy()
-        table = table32 if all_fp32 else table32.astype(np.float16)
-        with step("evaluate", "accuracy against the PyTorch fp32 reference"):
-            n_tok = min(opts.reason_tokens, cfg.reasoning.max_new_tokens)
-            status = lambda m: progress("status", m)
-            ref = run_side(TorchSide(model), data, n_tok, status)
-            cand_side = OrtSide(final_paths, cfg, table, label="bundle")
-            cand = run_side(cand_side, data, n_tok, status)
-            report = compare(ref, cand, data, cfg, table32, cand_side)
-            report["precision"] = dict(precisions)
-            report["fp32_stage_parity_max_abs"] = parity
-        p99 = report["waypoint_error_m"]["all"]["p99"]
-        if opts.max_waypoint_error is not None and p99 > opts.max_waypoint_error:
-            raise QuantizeError(f"waypoint error p99 {p99:.4f} m exceeds --max-waypoint-error "
-                                f"{opts.max_waypoint_error:g} m; no bundle written (try a "
-                                f"higher precision, e.g. --precision int8 or fp32)")
-        with step("write", f"writing the bundle to {opts.out}"):
-            golden, tol = golden_set(final_paths, specs, feeds, torch_outs, precisions)
-            arts = {n: StageArtifact(final_paths[n], precisions[n], settings[n]) for n in STAGES}
-            try:
-                write_bundle(Path(opts.out), cfg=cfg, stages=arts, embed_tokens=table,
-                             tokenizer=tokenizer, golden=golden, golden_tolerance=tol,
-                             weights=provenance, accuracy=report)
-            except (BundleWriteError, OSError) as e:
-                raise QuantizeError(f"writing the bundle to {opts.out}: {e}") from None
-        with step("verify", "verifying the written bundle (runtime.bundle.load_bundle)"):
-            from runtime.bundle import BundleError, load_bundle
-            try:
-                bundle = load_bundle(Path(opts.out))
-            except BundleError as e:
-                raise QuantizeError(f"the written bundle does not load: {e}") from None
-        sizes = {n: stage_bytes(final_paths[n]) for n in STAGES}
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    timings["total"] = time.perf_counter() - t_all
-    return BuildResult(Path(opts.out), bundle.manifest, report, sizes, parity, timings)
+def build_bundle(opts: QuantizeOptions, progress: Progress = lambda kind, msg: None
+                 ) -> BuildResult:
+    """Build and write the bundle for opts; returns what was written and measured.
+
+    progress(kind, message): kind "step" starts a step, "done" ends it, "status" is a
+    transient line inside a step. With opts.workdir every stage's output stays there,
+    and an error names the folder.
+    """
+    cfg, prec = check_options(opts)
+    steps = _Steps(progress)
+    with Workdir.open(opts.workdir, cfg.name, Path(opts.out)) as work:
+        try:
+            result = _run_stages(opts, cfg, prec, work, steps)
+        except QuantizeError as e:
+            if not work.keep:
+                raise
+            raise QuantizeError(f"{e} (stage outputs so far: {work.root})") from None
+    result.timings = steps.total()
+    return result
+
+
+def _run_stages(opts: QuantizeOptions, cfg: ModelConfig, prec: dict[str, Precision],
+                work: Workdir, run: "_Steps") -> BuildResult:
+    """build -> read_data -> export -> fold_fuse -> quantize -> evaluate -> write -> verify."""
+    status = lambda m: run.progress("status", m)
+    with run.step("model", f"building the {cfg.name} reference model"):
+        ref = build(cfg, opts.weights)
+    with run.step("data", "reading sensor frames (SyntheticSource) for calibration and "
+                          "evaluation"):
+        data = read_data(ref, opts.calib_frames, opts.eval_episodes, opts.eval_frames, opts.seed)
+    files, fused, final, settings = {n: s.file for n, s in stage_specs(cfg).items()}, {}, {}, {}
+    for name in STAGES:
+        with run.step(f"export.{name}", f"exporting {name} (fp32, {opts.exporter})"):
+            raw = export(name, ref, data, work.graph("fp32", files[name]), opts.exporter)
+            fused[name] = fold_fuse(name, cfg, raw, data, work.graph("fused", files[name]))
+    for name in STAGES:
+        with run.step(f"quantize.{name}", f"{name}: {prec[name]}"):
+            final[name] = work.graph("quantized", files[name])
+            settings[name] = quantize(name, prec[name], fused[name].path, final[name], data,
+                                      work.scratch, status)
+            settings[name]["exporter"] = opts.exporter
+    parity = {n: fused[n].parity for n in STAGES}
+    with run.step("evaluate", "accuracy against the PyTorch fp32 reference"):
+        report = evaluate(ref, data, reference_results(ref, data, opts.reason_tokens, status),
+                          final, prec, opts.reason_tokens, status=status)
+        report["precision"] = dict(prec)
+        report["fp32_stage_parity_max_abs"] = parity
+        work.save_report(report)
+    check_accuracy(report, opts.max_waypoint_error)
+    with run.step("write", f"writing the bundle to {opts.out}"):
+        write(opts.out, ref, data, final, prec, settings,
+              {n: fused[n].torch_out for n in STAGES}, report)
+    with run.step("verify", "verifying the written bundle (runtime.bundle.load_bundle)"):
+        bundle = verify(opts.out)
+    sizes = {n: stage_bytes(final[n]) for n in STAGES}
+    return BuildResult(Path(opts.out), bundle.manifest, report, sizes, parity, {})
+
+
+class _Steps:
+    """Progress lines and timings of build_bundle's steps."""
+
+    def __init__(self, progress: Progress):
+        self.progress, self.timings, self.t0 = progress, {}, time.perf_counter()
+
+    def step(self, name: str, msg: str) -> "_Timer":
+        self.progress("step", msg)
+        return _Timer(name, self.timings, self.progress)
+
+    def total(self) -> dict[str, float]:
+        self.timings["total"] = time.perf_counter() - self.t0
+        return self.timings
 
 
 class _Timer:

@@ -36,7 +36,8 @@ def frames():
 def tiny_fp32_bundle(tmp_path_factory):
     """The tiny preset exported at fp32 by the real quantize pipeline (seeded weights)."""
     from quantize.pipeline import QuantizeOptions, build_bundle
+    from quantize.precision import MIXES
     out = tmp_path_factory.mktemp("bundles") / "tiny-fp32"
-    build_bundle(QuantizeOptions(preset="tiny", precision={}, out=out, eval_episodes=2,
+    build_bundle(QuantizeOptions(preset="tiny", precision=MIXES["fp32"], out=out, eval_episodes=2,
                                  eval_frames=3, calib_frames=2, reason_tokens=8))
     return out

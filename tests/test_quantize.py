@@ -141,6 +141,77 @@ def test_cli_default_out_is_the_default_bundle(monkeypatch, tmp_path):
     assert _out_dir(args, args.preset).name == "tiny-int4"
 
 
+def test_cli_defaults_are_the_options_defaults():
+    """One place for the defaults: `quantize` with no arguments builds what
+    QuantizeOptions() builds (the int8 mix, not all-fp32), and the default preset is
+    edge.config's for quantize, train and measure."""
+    import argparse
+    from cli.quantize_cmd import add_quantize_parser
+    from cli.train_cmd import add_train_parser
+    from edge.config import DEFAULT_PRESET, PRESETS
+    from quantize.measure import parse_args
+    from quantize.pipeline import QuantizeOptions
+    from training.train import FIT_SCHEDULE, TrainOptions
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="command")
+    add_quantize_parser(sub)
+    add_train_parser(sub)
+    args, opts = parser.parse_args(["quantize"]), QuantizeOptions()
+    assert opts.precision == parse_precision(args.precision) == MIXES["int8"]
+    assert (args.preset, args.eval_instructions, args.eval_frames, args.calib_frames) == \
+        (opts.preset, opts.eval_episodes, opts.eval_frames, opts.calib_frames)
+    m = parse_args([])
+    assert (m.preset, m.eval_instructions, m.eval_frames, m.calib_frames) == \
+        (opts.preset, opts.eval_episodes, opts.eval_frames, opts.calib_frames)
+    t = parser.parse_args(["train", "--out", "h.safetensors"])
+    assert (t.preset, t.frames, t.answers, t.threads) == (
+        TrainOptions.preset, TrainOptions.frames, TrainOptions.answers, TrainOptions.threads)
+    assert opts.preset == m.preset == t.preset == DEFAULT_PRESET
+    assert set(FIT_SCHEDULE) == set(PRESETS)          # every preset has its fit schedule
+
+
+def test_options_precision_takes_the_default_mix_for_stages_left_out():
+    from quantize.precision import resolve_precision
+    assert resolve_precision({"backbone": "int4"}) == {**MIXES["default"], "backbone": "int4"}
+    with pytest.raises(PrecisionError, match="unknown stage 'heads'"):
+        resolve_precision({"heads": "int8"})
+    with pytest.raises(PrecisionError, match="unknown precision 'int2' for reason"):
+        resolve_precision({"reason": "int2"})
+
+
+def test_a_recipe_applies_any_pass_through_its_apply(st):
+    """A recipe runs whatever passes it holds (no dispatch on their types): a pass that
+    only renames the graph is recorded as it reports itself."""
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Rename:
+        name: str
+
+        def apply(self, model, ctx, workdir):
+            model.graph.name = self.name
+            return model, {"method": "rename", "to": self.name}
+
+    dst = st.work / "q-rename" / "plan_heads.onnx"
+    settings = quantize_stage("plan_heads", "fp32", st.paths["plan_heads"], dst,
+                              recipe=Recipe((Rename("renamed"),)))
+    assert settings["passes"] == [{"method": "rename", "to": "renamed"}]
+    assert onnx.load(str(dst), load_external_data=False).graph.name == "renamed"
+    with pytest.raises(PrecisionError, match="unknown precision 'int3'"):
+        quantize_stage("plan_heads", "int3", st.paths["plan_heads"], dst)
+
+
+def test_with_options_changes_only_the_passes_that_have_the_field():
+    from edge.contract import Precision
+    rec = RECIPES[("reason", Precision.INT4)]
+    aligned = rec.with_options(permute_k=False)
+    assert [p.permute_k for p in rec.passes] == [True, False]
+    assert [p.permute_k for p in aligned.passes] == [False, False]
+    assert [p.exclude for p in aligned.passes] == [p.exclude for p in rec.passes]
+    enc = RECIPES[("encoder", Precision.INT8)]
+    assert enc.with_options(permute_k=False) == enc     # no pass of it has the field
+
+
 def test_permuted_k_graph_is_exact_in_fp32():
     """permute_k (the int4 recipes) reorders each MatMul's K axis and its input: the same
     function, so only the quantization blocks move."""

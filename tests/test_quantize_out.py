@@ -137,3 +137,91 @@ def test_cli_refuses_frame_counts_past_the_bound(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "--calib-frames must be at most 10000, got 100000000" in err
     _one_line(err)
+
+
+# ----------------------------------------------------------------------------- --workdir
+
+def _quantize_with_workdir(capsys, out, workdir, *extra) -> tuple[int, str]:
+    rc = main(["quantize", "--preset", "tiny", "--precision", "int8", "--out", str(out),
+               "--workdir", str(workdir), *extra])
+    return rc, capsys.readouterr().err
+
+
+def test_cli_refuses_a_workdir_that_is_not_ours_and_keeps_it(tmp_path, capsys, monkeypatch):
+    w = tmp_path / "w"
+    (w / "fp32").mkdir(parents=True)
+    (w / "fp32" / "notes.txt").write_text("mine")
+    monkeypatch.setattr("quantize.pipeline.build_bundle", lambda *a, **k: pytest.fail("work began"))
+    rc, err = _quantize_with_workdir(capsys, tmp_path / "b", w)
+    assert rc == 2 and err.startswith(f"dsdrive-edge quantize: --workdir {w}: exists and is "
+                                      f"not a work directory written by dsdrive-edge"), err
+    _one_line(err)
+    assert (w / "fp32" / "notes.txt").read_text() == "mine"
+    assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("case", ["same", "inside out", "holds out", "a file"])
+def test_cli_refuses_a_workdir_overlapping_out_or_a_file(case, tmp_path, capsys, monkeypatch):
+    f = tmp_path / "f.txt"
+    f.write_text("keep")
+    b, d = tmp_path / "b", tmp_path / "d"
+    out, workdir = {"same": (b, b), "inside out": (b, b / "work"), "holds out": (d / "b", d),
+                    "a file": (b, f)}[case]
+    monkeypatch.setattr("quantize.pipeline.build_bundle", lambda *a, **k: pytest.fail("work began"))
+    rc, err = _quantize_with_workdir(capsys, out, workdir)
+    assert rc == 2 and err.startswith("dsdrive-edge quantize: --workdir"), err
+    _one_line(err)
+    assert f.read_text() == "keep"
+
+
+def test_a_workdir_of_ours_is_reused_and_only_our_outputs_removed(tmp_path):
+    from quantize.workdir import MARKER, Workdir, WorkdirError, check_workdir, is_our_workdir
+    root = tmp_path / "w"
+    with Workdir.open(root, "tiny") as work:
+        work.graph("fp32", "encoder.onnx").write_bytes(b"old graph")
+        work.save_report({"waypoint_error_m": 1.0})
+        scratch = work.scratch
+    assert not scratch.exists()                       # the quantizer's scratch never stays
+    assert is_our_workdir(root) and (root / MARKER).is_file()
+    check_workdir(root)                               # ours: accepted again
+    with Workdir.open(root, "tiny"):
+        pass
+    assert not (root / "fp32").exists() and not (root / "report.json").exists()
+    (root / "fused").mkdir()
+    (root / "fused" / "encoder.onnx.bak").write_text("a user's copy")
+    assert not is_our_workdir(root)
+    with pytest.raises(WorkdirError, match="not a work directory written by dsdrive-edge"):
+        Workdir.open(root, "tiny")
+    assert (root / "fused" / "encoder.onnx.bak").read_text() == "a user's copy"
+    with Workdir.open(None, "tiny") as temp:          # no --workdir: a temporary one
+        assert temp.root.is_dir()
+    assert not temp.root.exists()
+
+
+def test_workdir_keeps_every_stage_output_when_a_stage_fails(tmp_path, capsys):
+    """The accuracy bound fails after evaluate: no bundle, but every stage's output stays
+    in the workdir, and the error says where."""
+    import json
+
+    import onnx
+    from edge.contract import STAGES
+    out, work = tmp_path / "b", tmp_path / "work"
+    rc, err = _quantize_with_workdir(capsys, out, work, "--eval-instructions", "1",
+                                     "--eval-frames", "1", "--calib-frames", "1",
+                                     "--max-waypoint-error", "0", "--quiet")
+    last = err.strip().splitlines()[-1]
+    assert rc == 1 and "exceeds --max-waypoint-error 0 m" in last and str(work) in last, err
+    assert not out.exists()
+    for kind in ("fp32", "fused", "quantized"):
+        assert sorted(p.name for p in (work / kind).glob("*.onnx")) == sorted(
+            f"{s}.onnx" for s in STAGES), kind
+    meta = lambda kind: {p.key: p.value for p in onnx.load(
+        str(work / kind / "encoder.onnx"), load_external_data=False).metadata_props}
+    assert "dsdrive.folded_batchnorm" not in meta("fp32")      # as exported
+    assert int(meta("fused")["dsdrive.folded_batchnorm"]) > 0  # folded and fused
+    quantized = onnx.load(str(work / "quantized" / "backbone.onnx"), load_external_data=False)
+    assert any(n.op_type == "MatMulNBits" for n in quantized.graph.node)
+    report = json.loads((work / "report.json").read_text())
+    assert report["precision"]["backbone"] == "int8" and report["waypoint_error_m"]["all"]["p99"] > 0
+    assert set(report["fp32_stage_parity_max_abs"]) == set(STAGES)
+    assert not [p for p in tmp_path.iterdir() if p.name not in ("b", "work")]
