@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 DESCRIPTION = ("Fit the waypoint, end and reasoning heads with DSDrive's loss "
@@ -19,30 +20,40 @@ DESCRIPTION = ("Fit the waypoint, end and reasoning heads with DSDrive's loss "
 
 
 def add_train_parser(subparsers) -> argparse.ArgumentParser:
+    from edge.config import PRESETS
+    from training.fit import FitOptions as F
+    from training.train import DEFAULT_HOLDOUT, DEFAULT_SOURCES, FIT_SCHEDULE
+    from training.train import TrainOptions as T
+    per_preset = lambda i, unit: ", ".join(
+        f"{p} {'none' if v[i] is None else f'{v[i]:g}{unit}'}" for p, v in FIT_SCHEDULE.items())
     p = subparsers.add_parser("train", help="fit the planning and reasoning heads",
                               description=DESCRIPTION)
-    p.add_argument("--preset", default="smol", help="tiny | smol | llama-1b (default: smol)")
+    p.add_argument("--preset", default=T.preset,
+                   help=f"{' | '.join(PRESETS)} (default: {T.preset})")
     p.add_argument("--source", action="append", default=[], metavar="SPEC",
                    help="training drives (repeatable): synthetic:SEEDS (e.g. 0-3 or 0,2,5) or "
-                        "replay:DIR with poses in its measurements (default: synthetic:0-3)")
+                        f"replay:DIR with poses in its measurements (default: "
+                        f"{' '.join(DEFAULT_SOURCES)})")
     p.add_argument("--holdout", action="append", default=[], metavar="SPEC",
-                   help="held-out drives for the report, never trained on (default: "
-                        "synthetic:1000)")
+                   help=f"held-out drives for the report, never trained on (default: "
+                        f"{' '.join(DEFAULT_HOLDOUT)})")
     p.add_argument("--out", required=True, metavar="FILE.safetensors",
                    help="checkpoint to write (the report goes beside it as FILE.json)")
-    p.add_argument("--frames", type=int, default=400,
-                   help="frames per synthetic drive, 10 Hz (default: 400)")
-    p.add_argument("--steps", type=int, default=None, help="optimizer steps (default: 300 for "
-                                                           "smol, 120 otherwise)")
-    p.add_argument("--batch", type=int, default=16, help="samples per step (default: 16)")
-    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default: 1e-3)")
+    p.add_argument("--frames", type=int, default=T.frames,
+                   help=f"frames per synthetic drive, 10 Hz (default: {T.frames})")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"optimizer steps (default per preset: {per_preset(0, '')})")
+    p.add_argument("--batch", type=int, default=F.batch,
+                   help=f"samples per step (default: {F.batch})")
+    p.add_argument("--lr", type=float, default=F.lr,
+                   help=f"peak learning rate (default: {F.lr:g})")
     p.add_argument("--minutes", type=float, default=None,
                    help="fitting time budget: the schedule shrinks to the steps that fit and "
-                        "fitting stops when spent (default: 10 for smol and larger, none "
-                        "for tiny)")
-    p.add_argument("--answers", type=int, default=20,
-                   help="held-out key frames whose answers are decoded (default: 20)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
+                        f"fitting stops when spent (default per preset: {per_preset(1, ' min')})")
+    p.add_argument("--answers", type=int, default=T.answers,
+                   help=f"held-out key frames whose answers are decoded (default: {T.answers})")
+    p.add_argument("--threads", type=int, default=T.threads,
+                   help=f"torch threads (default: {T.threads})")
     return p
 
 
@@ -84,8 +95,8 @@ def _fail(msg: str, code: int) -> int:
 def train_main(args) -> int:
     from edge.config import PRESETS
     from training.features import TrainingDataError, parse_sources
-    from training.fit import FitOptions
-    from training.train import TrainError, TrainOptions, check_output, train
+    from training.train import (DEFAULT_HOLDOUT, DEFAULT_SOURCES, TrainError, TrainOptions,
+                                check_output, default_fit, train)
     if args.preset not in PRESETS:
         return _fail(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}", 2)
     for name, v, lo in (("--frames", args.frames, 8), ("--batch", args.batch, 1),
@@ -98,22 +109,21 @@ def train_main(args) -> int:
         return _fail(f"--lr must be > 0, got {args.lr}", 2)
     if args.minutes is not None and not args.minutes > 0:
         return _fail(f"--minutes must be > 0, got {args.minutes}", 2)
-    sources = args.source or ["synthetic:0-3"]
-    holdout = args.holdout or ["synthetic:1000"]
+    sources = args.source or list(DEFAULT_SOURCES)
+    holdout = args.holdout or list(DEFAULT_HOLDOUT)
     try:
         parse_sources(sources + holdout, args.frames)
         check_output(Path(args.out))
     except (TrainingDataError, TrainError) as e:
         return _fail(str(e), 2)
-    steps = args.steps or (300 if args.preset == "smol" else 120)
-    minutes = args.minutes if args.minutes is not None else (None if args.preset == "tiny"
-                                                             else 10.0)
+    fit = default_fit(args.preset, batch=args.batch, lr=args.lr)
+    if args.steps is not None:
+        fit = replace(fit, steps=args.steps)
+    if args.minutes is not None:
+        fit = replace(fit, time_budget_s=args.minutes * 60)
     opts = TrainOptions(preset=args.preset, sources=sources, holdout=holdout,
                         out=Path(args.out), frames=args.frames, answers=args.answers,
-                        threads=args.threads,
-                        fit=FitOptions(steps=steps, batch=args.batch, lr=args.lr,
-                                       time_budget_s=None if minutes is None
-                                       else minutes * 60))
+                        threads=args.threads, fit=fit)
     bar = ProgressBar(sys.stderr)
     try:
         result = train(opts, log=bar.log, status=bar.status)

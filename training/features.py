@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -135,12 +136,8 @@ class FrameEncoder:
     def __init__(self, model: DSDrive, onnx_path: Path | None = None, threads: int = 2):
         self.model, self.session = model, None
         if onnx_path is not None:
-            import onnxruntime as ort
-            so = ort.SessionOptions()
-            so.intra_op_num_threads = threads
-            so.log_severity_level = 3
-            self.session = ort.InferenceSession(str(onnx_path), so,
-                                                providers=["CPUExecutionProvider"])
+            from runtime.stages import cpu_session
+            self.session = cpu_session(onnx_path, threads)     # fixed shapes: one frame
 
     @torch.no_grad()
     def __call__(self, sensors: dict[str, np.ndarray], ids: np.ndarray,
@@ -156,7 +153,6 @@ class FrameEncoder:
 def export_encoder(model: DSDrive, path: Path, example: dict[str, np.ndarray]) -> Path:
     """The encoder stage at fp32 ONNX (quantize's exporter, with its attention fusion) as
     `path` (a folder: encoder.onnx + its external data), written whole or not at all."""
-    import shutil
     from quantize.export import export_stage
     from edge.contract import stage_specs
     from quantize.stages import EncoderStage
@@ -271,7 +267,7 @@ def _encoder(model, tokenizer, frame, cache: Path, use_onnx: bool, log) -> Frame
         want = FrameEncoder(model)(*_split(example))
         err = float((got - want).abs().max())
         if err > 1e-3 * max(1.0, float(want.abs().max())):
-            path.unlink()
+            shutil.rmtree(path)          # a folder (export_encoder): the next run re-exports
             raise TrainingDataError(f"exported encoder differs from PyTorch by {err:.2e}")
         log(f"features: encoder exported to ONNX ({time.perf_counter() - t0:.0f} s, "
             f"parity {err:.1e})")

@@ -25,7 +25,7 @@ from edge.model.dsdrive import DSDrive
 
 @dataclass(frozen=True)
 class FitOptions:
-    steps: int = 400
+    steps: int                      # optimizer steps (training.train.default_fit: per preset)
     batch: int = 16
     lr: float = 1e-3
     weight_decay: float = 0.01

@@ -9,13 +9,13 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from edge.config import get_preset
+from edge.config import DEFAULT_PRESET, get_preset
 from training.features import cache_dir, load_samples, parse_sources
 from training.fit import Dataset, FitOptions, fit
 
@@ -28,16 +28,34 @@ class TrainError(ValueError):
     """train cannot run as asked (one-line message)."""
 
 
+DEFAULT_SOURCES = ("synthetic:0-3",)      # training drives when none are given
+DEFAULT_HOLDOUT = ("synthetic:1000",)     # held-out drives, never trained on
+# The fit's schedule per preset when not given (`train --steps / --minutes`): optimizer
+# steps and the fitting time budget in minutes (None: no budget).
+FIT_SCHEDULE: dict[str, tuple[int, float | None]] = {
+    "tiny": (120, None), "smol": (300, 10.0), "llama-1b": (120, 10.0)}
+
+
+def default_fit(preset: str, **changes) -> FitOptions:
+    """FitOptions with the preset's schedule (FIT_SCHEDULE), `changes` on top."""
+    if preset not in FIT_SCHEDULE:
+        raise TrainError(f"unknown preset {preset!r}; known: {', '.join(FIT_SCHEDULE)}")
+    steps, minutes = FIT_SCHEDULE[preset]
+    return replace(FitOptions(steps=steps, time_budget_s=None if minutes is None
+                              else minutes * 60), **changes)
+
+
 @dataclass
 class TrainOptions:
-    preset: str = "smol"
-    sources: list[str] = field(default_factory=lambda: ["synthetic:0-3"])
-    holdout: list[str] = field(default_factory=lambda: ["synthetic:1000"])
+    """What `train` fits. The defaults are the CLI's (cli/train_cmd.py reads them here)."""
+    preset: str = DEFAULT_PRESET
+    sources: list[str] = field(default_factory=lambda: list(DEFAULT_SOURCES))
+    holdout: list[str] = field(default_factory=lambda: list(DEFAULT_HOLDOUT))
     out: Path = Path("heads.safetensors")
     frames: int = 400                 # per synthetic seed (10 Hz)
     answers: int = 20                 # held-out key frames decoded greedily
-    fit: FitOptions = field(default_factory=FitOptions)
-    threads: int = 1
+    fit: FitOptions | None = None     # None: default_fit(preset)
+    threads: int = 1                  # torch threads
 
 
 @dataclass
@@ -103,15 +121,8 @@ def save_checkpoint(model, out: Path, meta: dict) -> None:
     os.replace(tmp, out)
 
 
-def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
-          status: Callable[[str], None] = lambda m: None) -> TrainResult:
-    """Fit the planning and reasoning heads of `opts.preset`; see the module docstring."""
-    from edge.model.build import build_model, default_weights
-    from edge.paths import home
-    from quantize.pipeline import load_tokenizer
-    from training.evaluate import answer_metrics, planning_metrics, teacher_forced_accuracy
-
-    t_all = time.perf_counter()
+def _check(opts: TrainOptions):
+    """What train refuses before any work: (cfg, training drives, held-out drives)."""
     try:
         cfg = get_preset(opts.preset)
     except ValueError as e:
@@ -124,40 +135,72 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
         raise TrainError(f"held-out drive {sorted(overlap)[0]} is also a training drive")
     if opts.frames < 8:
         raise TrainError(f"--frames must be >= 8, got {opts.frames}")
-    torch.set_num_threads(max(1, opts.threads))
-    model, prov = build_model(cfg)
-    tokenizer = load_tokenizer(None, cfg)
+    return cfg, train_drives, held_drives
+
+
+def _datasets(model, tokenizer, cfg, drives, log, status) -> tuple[Dataset, Dataset]:
+    """(training, held-out) Datasets from the frozen parts' cached features."""
+    from edge.model.build import default_weights
+    from edge.paths import home
     weights_tag = (default_weights(cfg).backbone or "seeded").replace("/", "_")
     cache = cache_dir(home(), cfg, weights_tag)
-    t0 = time.perf_counter()
     use_onnx = cfg.name != "tiny"
-    train_s = load_samples(model, tokenizer, train_drives, cache, use_onnx, log, status)
-    held_s = load_samples(model, tokenizer, held_drives, cache, use_onnx, log, status)
-    t_features = time.perf_counter() - t0
-    max_answer = cfg.reasoning.max_new_tokens
-    eos = tokenizer.eos_id
-    data = Dataset(train_s, tokenizer, max_answer, eos)
-    held = Dataset(held_s, tokenizer, max_answer, eos)
-    log(f"samples: {len(data)} training, {len(held)} held-out; features {t_features:.0f} s")
+    train_s, held_s = (load_samples(model, tokenizer, d, cache, use_onnx, log, status)
+                       for d in drives)
+    max_answer, eos = cfg.reasoning.max_new_tokens, tokenizer.eos_id
+    return (Dataset(train_s, tokenizer, max_answer, eos),
+            Dataset(held_s, tokenizer, max_answer, eos))
 
-    t0 = time.perf_counter()
-    losses = fit(model, data, tokenizer.bos_id, eos, opts.fit,
-                 progress=lambda s, n, l: status(
-                     f"step {s}/{n}  loss {l['total']:.3f} (wp {l['waypoints']:.3f} m, "
-                     f"answer {l['answer']:.3f}, end {l['end']:.3f})"))
-    t_fit = time.perf_counter() - t0
-    log(f"fit: {len(losses)} steps in {t_fit:.0f} s, loss {losses[0]['total']:.3f} -> "
-        f"{np.mean([l['total'] for l in losses[-10:]]):.3f}")
 
-    t0 = time.perf_counter()
+def _heldout_metrics(model, held: Dataset, tokenizer, answers: int) -> dict:
+    """The report's `heldout`: planning metrics, teacher-forced accuracy on up to 64
+    frames, decoded answers on `answers` key frames (seeded choice)."""
+    from training.evaluate import answer_metrics, planning_metrics, teacher_forced_accuracy
     rng = np.random.default_rng(0)
     plan = planning_metrics(model, held)
     tf_idx = np.sort(rng.choice(len(held), min(len(held), 64), replace=False))
     tf_acc = teacher_forced_accuracy(model, held, tokenizer.bos_id, tf_idx)
-    key = np.sort(rng.choice(len(held), min(len(held), opts.answers), replace=False))
-    answers = answer_metrics(model, held, tokenizer, key) if opts.answers > 0 else None
-    t_eval = time.perf_counter() - t0
+    key = np.sort(rng.choice(len(held), min(len(held), answers), replace=False))
+    decoded = answer_metrics(model, held, tokenizer, key) if answers > 0 else None
+    return {"planning": plan, "teacher_forced_token_accuracy": tf_acc,
+            "teacher_forced_frames": int(len(tf_idx)), "answers": decoded}
 
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
+          status: Callable[[str], None] = lambda m: None) -> TrainResult:
+    """Fit the planning and reasoning heads of `opts.preset`; see the module docstring."""
+    from edge.model.build import build_model
+    from quantize.pipeline import load_tokenizer
+    t_all = time.perf_counter()
+    cfg, train_drives, held_drives = _check(opts)
+    fit_opts = opts.fit or default_fit(cfg.name)
+    torch.set_num_threads(max(1, opts.threads))
+    model, prov = build_model(cfg)
+    tokenizer = load_tokenizer(None, cfg)
+    t0 = time.perf_counter()
+    data, held = _datasets(model, tokenizer, cfg, (train_drives, held_drives), log, status)
+    t_features = time.perf_counter() - t0
+    log(f"samples: {len(data)} training, {len(held)} held-out; features {t_features:.0f} s")
+
+    t0 = time.perf_counter()
+    losses = fit(model, data, tokenizer.bos_id, tokenizer.eos_id, fit_opts,
+                 progress=lambda s, n, l: status(
+                     f"step {s}/{n}  loss {l['total']:.3f} (wp {l['waypoints']:.3f} m, "
+                     f"answer {l['answer']:.3f}, end {l['end']:.3f})"))
+    t_fit = time.perf_counter() - t0
+    last10 = {k: float(np.mean([l[k] for l in losses[-10:]])) for k in losses[0]}
+    log(f"fit: {len(losses)} steps in {t_fit:.0f} s, loss {losses[0]['total']:.3f} -> "
+        f"{last10['total']:.3f}")
+
+    t0 = time.perf_counter()
+    heldout = _heldout_metrics(model, held, tokenizer, opts.answers)
+    t_eval = time.perf_counter() - t0
     meta = {"preset": cfg.name, "trained": ",".join(TRAINED_PARTS),
             "seeded": ",".join(FROZEN_PARTS) + ",visual_encoder",
             "data": " ".join(opts.sources) + f" ({opts.frames} frames each)",
@@ -167,17 +210,12 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
         "format": CHECKPOINT_FORMAT + "-report", "checkpoint": str(opts.out),
         "preset": cfg.name, "sources": opts.sources, "holdout": opts.holdout,
         "frames_per_drive": opts.frames, "samples": {"train": len(data), "holdout": len(held)},
-        "fit": asdict(opts.fit), "steps": len(losses),
-        "loss": {"first": losses[0], "last10_mean": {k: float(np.mean([l[k] for l in losses[-10:]]))
-                                                      for k in losses[0]}},
-        "heldout": {"planning": plan, "teacher_forced_token_accuracy": tf_acc,
-                    "teacher_forced_frames": int(len(tf_idx)), "answers": answers},
-        "weights": meta,
+        "fit": asdict(fit_opts), "steps": len(losses),
+        "loss": {"first": losses[0], "last10_mean": last10},
+        "heldout": heldout, "weights": meta,
         "seconds": {"features": t_features, "fit": t_fit, "eval": t_eval,
                     "total": time.perf_counter() - t_all},
     }
     rep = report_path_for(Path(opts.out))
-    tmp = rep.with_name(rep.name + ".part")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(tmp, rep)
+    _write_json(rep, report)
     return TrainResult(Path(opts.out), rep, report, losses)
