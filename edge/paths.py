@@ -4,7 +4,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-DEFAULT_BUNDLE_NAME = "smol-default"
+from edge.config import DEFAULT_PRESET
+
+DEFAULT_BUNDLE_NAME = f"{DEFAULT_PRESET}-default"   # the default preset, default precision mix
 
 
 def home() -> Path:
