@@ -19,36 +19,39 @@ import json
 import statistics
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from quantize.precision import MIXES, RECIPES, QuantContext, Recipe, WeightOnly, quantize_stage
-from edge.contract import STAGES
+from edge.config import get_preset
+from edge.contract import STAGES, Precision
+from quantize.pipeline import (Data, QuantizeOptions, Reference, build, evaluate, export,
+                               fold_fuse, read_data, reference_results, stage_bytes,
+                               token_tables)
+from quantize.precision import MIXES, RECIPES, QuantContext, Recipe, quantize_stage
+
+Variant = dict[str, tuple[Precision, Recipe | None]]     # stage -> (precision, recipe or None
+                                                          # for the table's)
 
 
-# variant -> {stage: (precision, recipe or None for the table's)}
-def variants() -> dict[str, dict[str, tuple[str, Recipe | None]]]:
+def variants() -> dict[str, Variant]:
     mix = lambda name: {s: (p, None) for s, p in MIXES[name].items()}
-    aligned = lambda stage: Recipe(tuple(replace(p, permute_k=False) if isinstance(p, WeightOnly)
-                                         else p for p in RECIPES[(stage, "int4")].passes))
+    aligned = lambda stage: RECIPES[(stage, Precision.INT4)].with_options(permute_k=False)
     return {
         "fp32": mix("fp32"),
         "int8": mix("int8"),
         "int4": mix("int4"),
-        "int4-aligned": {**mix("int4"), "backbone": ("int4", aligned("backbone")),
-                         "reason": ("int4", aligned("reason"))},
+        "int4-aligned": {**mix("int4"), "backbone": (Precision.INT4, aligned("backbone")),
+                         "reason": (Precision.INT4, aligned("reason"))},
     }
 
 
-def time_stage(path: Path, feeds: dict[str, np.ndarray], threads: int, reps: int) -> dict:
-    """Wall ms (min, median) of one stage call after a warm-up, `threads` intra-op threads."""
-    import onnxruntime as ort
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.log_severity_level = 3
-    s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+def time_stage(stage: str, path: Path, feeds: dict[str, np.ndarray], threads: int,
+               reps: int) -> dict:
+    """Wall ms (min, median) of one stage call after a warm-up, `threads` intra-op threads,
+    in a session as the runtime opens it (runtime.stages.cpu_session)."""
+    from runtime.stages import FIXED_SHAPE_STAGES, cpu_session
+    s = cpu_session(path, threads, fixed_shapes=stage in FIXED_SHAPE_STAGES)
     s.run(None, feeds)
     wall, cpu = [], []
     for _ in range(reps):
@@ -72,91 +75,90 @@ def timing_feeds(feeds: dict[str, dict]) -> dict[str, dict]:
             "reason T=1": ("reason", r1)}
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m quantize.measure", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", default="smol")
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    d = QuantizeOptions
+    ap = argparse.ArgumentParser(prog="python -m quantize.measure",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default=d.preset)
     ap.add_argument("--variants", default=",".join(variants()))
-    ap.add_argument("--eval-instructions", type=int, default=6)
-    ap.add_argument("--eval-frames", type=int, default=8)
-    ap.add_argument("--calib-frames", type=int, default=16)
+    ap.add_argument("--eval-instructions", type=int, default=d.eval_episodes)
+    ap.add_argument("--eval-frames", type=int, default=d.eval_frames)
+    ap.add_argument("--calib-frames", type=int, default=d.calib_frames)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--work", metavar="DIR", default=None)
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
+
+class Builds:
+    """Quantized stage graphs under `work`, each (stage, precision, recipe) built once."""
+
+    def __init__(self, work: Path, fp32: dict[str, Path], data: Data, log):
+        self.work, self.fp32, self.data, self.log = work, fp32, data, log
+        self.built: dict[tuple, tuple[Path, float]] = {}      # key -> (path, seconds)
+
+    def path(self, stage: str, prec: Precision, recipe: Recipe | None) -> tuple[Path, float]:
+        key = (stage, prec, repr(recipe))
+        if key not in self.built:
+            dst = self.work / f"{stage}-{prec}-{len(self.built)}" / self.fp32[stage].name
+            dst.parent.mkdir(parents=True)
+            t = time.perf_counter()
+            ctx = QuantContext(calibration=lambda: iter(self.data.calib), workdir=self.work)
+            quantize_stage(stage, prec, self.fp32[stage], dst, ctx, recipe=recipe)
+            self.built[key] = dst, time.perf_counter() - t
+            self.log(f"quantize {stage} {prec}: {self.built[key][1]:.1f} s")
+        return self.built[key]
+
+
+def measure_variant(name: str, var: Variant, ref: Reference, data: Data, ref_results,
+                    builds: Builds, args, log) -> dict:
+    """Sizes, quantization and stage times, and the accuracy report of one variant."""
+    made = {s: builds.path(s, p, r) for s, (p, r) in var.items()}
+    paths = {s: path for s, (path, _) in made.items()}
+    precision = {s: p for s, (p, _) in var.items()}
+    t = time.perf_counter()
+    rep = evaluate(ref, data, ref_results, paths, precision, QuantizeOptions.reason_tokens,
+                   label=name)
+    log(f"evaluate {name}: {time.perf_counter() - t:.1f} s")
+    table = token_tables(ref.model, precision)[1]
+    return {"precision": precision,
+            "bytes": {s: stage_bytes(paths[s]) for s in STAGES},
+            "embeddings_bytes": int(table.nbytes),
+            "quantize_s": {s: seconds for s, (_, seconds) in made.items()},
+            "times": {k: time_stage(s, paths[s], f, args.threads, args.reps)
+                      for k, (s, f) in timing_feeds(data.feeds).items()},
+            "accuracy": rep}
+
+
+def main(argv: list[str] | None = None) -> int:
     import tempfile
-
-    from edge.config import get_preset
-    from edge.model.build import build_model
-    from quantize.export import export_stage
-    from quantize.pipeline import load_tokenizer, stage_bytes
-    from quantize.report import (OrtSide, TorchSide, calibration_feeds, compare, eval_data,
-                                 format_reports, run_side)
-    from edge.contract import stage_specs
-    from quantize.stages import example_inputs, stage_modules
-
+    from quantize.report import format_reports
+    args = parse_args(argv)
     log = lambda m: print(m, file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    cfg = get_preset(args.preset)
-    model, prov = build_model(cfg)
-    tok = load_tokenizer(None, cfg)
-    calib = calibration_feeds(cfg, tok, args.calib_frames)
-    data = eval_data(cfg, tok, args.eval_instructions, args.eval_frames)
-    first = calib[0]
-    feeds = example_inputs(model, {k: v for k, v in first.items() if not k.startswith("instr")},
-                           first["instruction_ids"], first["instruction_mask"], bos_id=tok.bos_id)
-    specs, mods = stage_specs(cfg), stage_modules(model)
+    ref = build(get_preset(args.preset))
+    data = read_data(ref, args.calib_frames, args.eval_instructions, args.eval_frames)
     work = Path(args.work or tempfile.mkdtemp(prefix="dsdrive-measure-"))
     fp32 = {}
     for n in STAGES:
         t = time.perf_counter()
-        fp32[n] = export_stage(mods[n], specs[n], feeds[n], work / "fp32" / specs[n].file)
+        raw = export(n, ref, data, work / "export" / f"{n}.onnx", QuantizeOptions.exporter)
+        fp32[n] = fold_fuse(n, ref.cfg, raw, data, work / "fp32" / f"{n}.onnx").path
         log(f"export {n}: {time.perf_counter() - t:.1f} s")
-    n_tok = min(64, cfg.reasoning.max_new_tokens)
     t = time.perf_counter()
-    ref = run_side(TorchSide(model), data, n_tok)
+    ref_results = reference_results(ref, data, QuantizeOptions.reason_tokens)
     log(f"reference: {time.perf_counter() - t:.1f} s")
-    table32 = model.llm_model.embed_tokens.weight.detach().numpy()
-
-    built: dict[tuple, tuple[Path, float]] = {}
-
-    def stage_path(stage: str, prec: str, recipe) -> Path:
-        key = (stage, prec, repr(recipe))
-        if key not in built:
-            dst = work / f"{stage}-{prec}-{len(built)}" / specs[stage].file
-            dst.parent.mkdir(parents=True)
-            t = time.perf_counter()
-            ctx = QuantContext(calibration=lambda: iter(calib), workdir=work)
-            quantize_stage(stage, prec, fp32[stage], dst, ctx, recipe=recipe)
-            built[key] = dst, time.perf_counter() - t
-            log(f"quantize {stage} {prec}: {built[key][1]:.1f} s")
-        return built[key][0]
-
-    results = {}
-    for name in args.variants.split(","):
-        var = variants()[name]
-        paths = {s: stage_path(s, p, r) for s, (p, r) in var.items()}
-        all_fp32 = all(p == "fp32" for p, _ in var.values())
-        table = table32 if all_fp32 else table32.astype(np.float16)
-        t = time.perf_counter()
-        side = OrtSide(paths, cfg, table, label=name)
-        cand = run_side(side, data, n_tok)
-        rep = compare(ref, cand, data, cfg, table32, side)
-        log(f"evaluate {name}: {time.perf_counter() - t:.1f} s")
-        times = {k: time_stage(paths[s], f, args.threads, args.reps)
-                 for k, (s, f) in timing_feeds(feeds).items()}
-        results[name] = {"precision": {s: p for s, (p, _) in var.items()},
-                         "bytes": {s: stage_bytes(paths[s]) for s in STAGES},
-                         "embeddings_bytes": int(table.nbytes),
-                         "quantize_s": {s: built[(s, p, repr(r))][1] for s, (p, r) in var.items()},
-                         "times": times, "accuracy": rep}
-    print(format_tables(results, cfg.name, args.threads))
+    builds = Builds(work, fp32, data, log)
+    results = {name: measure_variant(name, variants()[name], ref, data, ref_results, builds,
+                                     args, log)
+               for name in args.variants.split(",")}
+    print(format_tables(results, ref.cfg.name, args.threads))
     print()
     print(format_reports({k: v["accuracy"] for k, v in results.items()}))
     log(f"total {time.perf_counter() - t0:.0f} s")
     if args.json:
-        Path(args.json).write_text(json.dumps({"preset": cfg.name, "weights": prov,
+        Path(args.json).write_text(json.dumps({"preset": ref.cfg.name, "weights": ref.provenance,
                                                "results": results}, indent=2, default=float))
     return 0
 
