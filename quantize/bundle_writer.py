@@ -128,17 +128,23 @@ def _nearest_existing(path: Path) -> Path:
     return path
 
 
+def read_marker(folder: Path, name: str, fmt: str) -> dict | None:
+    """The JSON object in folder/name when folder is a real directory and the object's
+    `format` is fmt (our manifest or work-directory marker), else None."""
+    if folder.is_symlink() or not folder.is_dir():
+        return None
+    try:
+        obj = json.loads((folder / name).read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    return obj if isinstance(obj, dict) and obj.get("format") == fmt else None
+
+
 def is_our_bundle(path: Path) -> bool:
     """A directory this writer made: a manifest of our format, and nothing in it that the
     manifest does not list (a file a user added is not ours to delete)."""
-    if path.is_symlink() or not path.is_dir():
-        return False
-    try:
-        manifest = json.loads((path / MANIFEST).read_text())
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-        return False
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT \
-            or not isinstance(manifest.get("files"), dict):
+    manifest = read_marker(path, MANIFEST, FORMAT)
+    if manifest is None or not isinstance(manifest.get("files"), dict):
         return False
     listed = {MANIFEST, *map(str, manifest["files"])}
     dirs = {p.parent.as_posix() for p in map(Path, listed)} - {"."}

@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 from edge.contract import STAGES
-from quantize.bundle_writer import BundleWriteError, check_dir
+from quantize.bundle_writer import BundleWriteError, check_dir, jsonable, read_marker
 
 FORMAT = "dsdrive-edge-workdir"
 VERSION = 1
@@ -39,13 +39,7 @@ class WorkdirError(BundleWriteError):
 
 def is_our_workdir(path: Path) -> bool:
     """A directory this module wrote: our marker, and only the layout's files in it."""
-    if path.is_symlink() or not path.is_dir():
-        return False
-    try:
-        marker = json.loads((path / MARKER).read_text())
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-        return False
-    if not isinstance(marker, dict) or marker.get("format") != FORMAT:
+    if read_marker(path, MARKER, FORMAT) is None:
         return False
     for p in path.iterdir():
         if p.is_symlink():
@@ -112,7 +106,6 @@ class Workdir:
         return folder / file
 
     def save_report(self, report: dict) -> Path:
-        from quantize.bundle_writer import jsonable
         path = self.root / REPORT
         path.write_text(json.dumps(jsonable(report), indent=2) + "\n")
         return path
