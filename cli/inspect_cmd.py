@@ -43,9 +43,10 @@ def count_parameters(preset: str) -> list[dict]:
 
 
 def add_inspect_parser(sub) -> None:
+    from cli.args import add_preset
     p = sub.add_parser("inspect", help="parameter counts of a preset, or a bundle's manifest")
     p.add_argument("bundle", nargs="?", help="bundle directory (omit to inspect --preset)")
-    p.add_argument("--preset", default=None, help="tiny | smol | llama-1b")
+    add_preset(p, None)
     p.add_argument("--json", action="store_true", help="machine-readable output")
 
 

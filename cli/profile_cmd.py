@@ -19,23 +19,18 @@ DESCRIPTION = ("Measure time and peak memory per stage on this host with the sam
 
 
 def add_profile_parser(subparsers):
+    from cli.args import add_device
     p = subparsers.add_parser("profile", help="verify a bundle against a device profile",
                               description=DESCRIPTION)
-    p.add_argument("--profile", required=True,
-                   help="device profile: a shipped name (orin, cpu-2core, ...), a .toml path, "
-                        "or auto (the shipped profile that matches this host)")
-    p.add_argument("--bundle", metavar="DIR", help="bundle directory (default: the default bundle)")
+    add_device(p)
     p.add_argument("--ticks", type=int, default=60, metavar="N",
                    help="ticks measured after warm-up (default 60)")
     p.add_argument("--warmup-ticks", type=int, default=3, metavar="N",
                    help="ticks run first and left out of every figure (default 3)")
-    p.add_argument("--source", default="synthetic", metavar="SPEC",
-                   help="synthetic | synthetic:SEED | replay:DIR")
     p.add_argument("--report", metavar="FILE", help="write the JSON report here")
     p.add_argument("--trace", metavar="FILE", help="write a Chrome/Perfetto trace here")
     p.add_argument("--plots", metavar="PREFIX",
                    help="write PREFIX.hist.png and PREFIX.timeline.png (needs matplotlib)")
-    p.add_argument("--no-reasoning", action="store_true", help="plan only")
     return p
 
 

@@ -22,13 +22,12 @@ MAX_FRAMES_ARG = 10_000        # --eval-frames / --eval-instructions / --calib-f
 
 
 def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
-    from edge.config import PRESETS
+    from cli.args import add_preset
     from quantize.pipeline import QuantizeOptions as Q
     from quantize.precision import DEFAULT_SPEC
     p = subparsers.add_parser("quantize", help="export + quantize the model into a bundle",
                               description=DESCRIPTION)
-    p.add_argument("--preset", default=Q.preset,
-                   help=f"{' | '.join(PRESETS)} (default: {Q.preset})")
+    add_preset(p, Q.preset)
     p.add_argument("--weights", action="append", default=[], metavar="PART=SOURCE",
                    help="weight source per part (repeatable): backbone=smollm2|FILE.gguf|HF_DIR, "
                         "vision=FILE, lmdrive=FILE, reasoning=FILE (default: the preset's)")

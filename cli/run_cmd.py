@@ -24,20 +24,14 @@ DESCRIPTION = ("Run the planning + reasoning loop: plan every tick at the profil
 
 
 def add_run_parser(subparsers) -> argparse.ArgumentParser:
+    from cli.args import add_device
     p = subparsers.add_parser("run", help="run the real-time loop on a bundle",
                               description=DESCRIPTION)
-    p.add_argument("--profile", required=True,
-                   help="device profile: a shipped name (orin, cpu-2core, ...), a .toml path, "
-                        "or auto (the shipped profile that matches this host)")
-    p.add_argument("--bundle", metavar="DIR",
-                   help="bundle directory (default: the one `dsdrive-edge quantize` builds)")
-    p.add_argument("--source", default="synthetic", metavar="SPEC",
-                   help="synthetic | synthetic:SEED | replay:DIR (default: synthetic)")
+    add_device(p)
     stop = p.add_mutually_exclusive_group()
     stop.add_argument("--ticks", type=int, metavar="N", help="stop after N ticks")
     stop.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--log", metavar="FILE", help="write one JSON line per tick to FILE")
-    p.add_argument("--no-reasoning", action="store_true", help="plan only; no reasoning answers")
     p.add_argument("--quiet", action="store_true", help="print the summary only")
     return p
 

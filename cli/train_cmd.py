@@ -20,7 +20,7 @@ DESCRIPTION = ("Fit the waypoint, end and reasoning heads with DSDrive's loss "
 
 
 def add_train_parser(subparsers) -> argparse.ArgumentParser:
-    from edge.config import PRESETS
+    from cli.args import add_preset
     from training.fit import FitOptions as F
     from training.train import DEFAULT_HOLDOUT, DEFAULT_SOURCES, FIT_SCHEDULE
     from training.train import TrainOptions as T
@@ -28,8 +28,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
         f"{p} {'none' if v[i] is None else f'{v[i]:g}{unit}'}" for p, v in FIT_SCHEDULE.items())
     p = subparsers.add_parser("train", help="fit the planning and reasoning heads",
                               description=DESCRIPTION)
-    p.add_argument("--preset", default=T.preset,
-                   help=f"{' | '.join(PRESETS)} (default: {T.preset})")
+    add_preset(p, T.preset)
     p.add_argument("--source", action="append", default=[], metavar="SPEC",
                    help="training drives (repeatable): synthetic:SEEDS (e.g. 0-3 or 0,2,5) or "
                         f"replay:DIR with poses in its measurements (default: "
