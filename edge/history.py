@@ -1,14 +1,23 @@
-"""The LMDrive agent's history rules, shared by the reference and the runtime (no torch).
+"""The LMDrive agent's sequence rules, shared by the reference and the runtime (no torch).
 
 Frames since the last reset are numbered 0..n-1. The backbone sees frames 0, 4, 8, ...
 (a stable prefix: once in, a strided frame never changes) plus the newest frame when it
 is off the stride (transient: it leaves the sequence at the next tick).
+
+One function per rule, each used by the eager reference (edge.model), the stage driver
+(runtime.driver) and the accuracy report: which frames are in the sequence
+(`kept_frames`, `is_stable`), where their rows are (`sequence_layout`), which frames are
+the reasoning context (`context_frames`, and their rows `context_rows`), the instruction's padded ids
+(`pad_instruction`) and the decoder's repeat penalty (`apply_repeat_penalty`).
 """
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
-from edge.config import HistoryConfig
+import numpy as np
+
+from edge.config import TOKENS_PER_FRAME, HistoryConfig
 
 RESET_INSTRUCTION = "instruction changed"
 RESET_MAX_FRAMES = "history over max frames"
@@ -28,6 +37,56 @@ def kept_frames(n_frames: int, stride: int) -> list[int]:
 def is_stable(index: int, stride: int) -> bool:
     """A strided frame stays in the sequence for the rest of the history."""
     return index % stride == 0
+
+
+def context_frames(n_frames: int, stride: int, count: int) -> list[int]:
+    """The frames whose 4 rows are the reasoning context: the newest `count` frames of
+    the sequence (fewer if the history is shorter), oldest first."""
+    kept = kept_frames(n_frames, stride)
+    return kept[-count:] if count > 0 else []
+
+
+def sequence_layout(n_instruction: int, kept: Sequence[int],
+                    notices: Mapping[int, Sequence[int]] | None = None) -> tuple[dict[int, int], int]:
+    """Where each kept frame's 4 tokens start in `[instruction] [frame] [its notice] ...`
+    (positions contiguous from 0), and the sequence length. For full recomputation."""
+    starts, length = {}, n_instruction
+    for f in kept:
+        starts[f] = length
+        length += TOKENS_PER_FRAME + len((notices or {}).get(f, ()))
+    return starts, length
+
+
+def context_rows(starts: Mapping[int, int], frames: Sequence[int]) -> list[int]:
+    """Sequence rows of `frames` (context_frames' pick), 4 each, oldest first, given each
+    frame's first row (sequence_layout): the reasoning context in a full recomputation."""
+    return [starts[f] + j for f in frames for j in range(TOKENS_PER_FRAME)]
+
+
+def pad_instruction(ids: Sequence[int], length: int,
+                    out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Token ids cut to `length` -> (ids [1, length] int64, mask [1, length] int64), the
+    encoder's instruction inputs (padding is masked). `out`: arrays to fill in place."""
+    ids = list(ids)[:length]
+    padded, mask = out if out is not None else (np.zeros((1, length), np.int64),
+                                                np.zeros((1, length), np.int64))
+    padded.fill(0)
+    mask.fill(0)
+    padded[0, :len(ids)] = ids
+    mask[0, :len(ids)] = 1
+    return padded, mask
+
+
+def apply_repeat_penalty(logits: np.ndarray, generated: Iterable[int] | np.ndarray,
+                         p: float) -> np.ndarray:
+    """The decoder's CTRL-style repeat penalty, in place on logits [V] (returned): over
+    the set of ids generated so far in this answer (not the context, not BOS), logit / p
+    if logit > 0 else logit * p. Repeated ids count once (one fancy-indexed write)."""
+    idx = np.fromiter(generated, np.int64) if not isinstance(generated, np.ndarray) else generated
+    if idx.size and p != 1.0:
+        picked = logits[idx]
+        logits[idx] = np.where(picked > 0, picked / p, picked * p)
+    return logits
 
 
 @dataclass
@@ -88,6 +147,9 @@ class History:
 
     def kept(self) -> list[int]:
         return kept_frames(self.n_frames, self.cfg.stride)
+
+    def context(self, count: int) -> list[int]:
+        return context_frames(self.n_frames, self.cfg.stride, count)
 
     def newest(self) -> int:
         return self.n_frames - 1

@@ -7,17 +7,19 @@ newest). For every step: waypoint error (m) per horizon, P(end) and its flag
 greedy reasoning tokens from that step's context, free-running and teacher-forced. Once:
 perplexity of the backbone on a fixed English text.
 
-The candidate side runs the ONNX graphs with onnxruntime: the encoder per frame, the
-backbone over the sequence in chunks of <= 64 tokens through its KV cache, the plan heads,
-the reasoning step with its cache, token embeddings from the bundle's table (fp16 unless
+The reference side recomputes the whole sequence every step (the oracle). The candidate
+side drives the stage files through the runtime's own stage driver (runtime.driver:
+Planner and Reasoner over runtime.stages.OrtStages), so the report scores the path that
+ships: the instruction and the strided frames stay in the backbone's KV cache, an
+off-stride newest frame is transient, prefill goes in chunks, the context rows and the
+repeat penalty are the runtime's; token embeddings from the bundle's table (fp16 unless
 every stage is fp32). Logits for perplexity use the fp32 tied table on both sides, so the
 perplexity measures the backbone (and the embedding table), not an LM head the runtime
 never runs.
 """
 from __future__ import annotations
 
-from edge.heads import p_end_from_logits
-
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,11 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from edge.config import N_WAYPOINTS, TOKENS_PER_FRAME, ModelConfig
-from edge.history import kept_frames
-from edge.contract import MAX_BACKBONE_T, STAGES
+from edge.heads import p_end_from_logits
+from edge.history import (context_frames, context_rows, kept_frames, pad_instruction,
+                          sequence_layout)
+from runtime.driver import Planner, Reasoner, cache_shape
+from runtime.stages import OrtStages
 
 # Fixed English text for the backbone's perplexity (plain prose, ~640 tokens), scored in
-# windows of the backbone's max_seq_len (the KV cache length), each from position 0.
+# windows of the backbone's KV cache length (text_window), each from position 0.
 PERPLEXITY_TEXT = (
     "The history of the automobile begins with steam engines in the eighteenth century, "
     "but the modern car took shape only when the internal combustion engine became light "
@@ -77,6 +82,11 @@ PERPLEXITY_TEXT = (
 HORIZONS_S = tuple(0.5 * (i + 1) for i in range(N_WAYPOINTS))   # waypoint spacing 0.5 s
 
 
+def text_window(cfg: ModelConfig) -> int:
+    """Tokens per perplexity window: the backbone cache's slots (the stage I/O table)."""
+    return cache_shape(cfg, "backbone")[3]
+
+
 # ----------------------------------------------------------------------------- data
 
 @dataclass
@@ -101,6 +111,7 @@ class EvalData:
     text_ids: list[int]
     bos_id: int
     seed: int
+    tokenizer: object = None             # what tokenized it (the candidate's stage driver reads it)
 
     def text_windows(self, length: int) -> list[list[int]]:
         return [self.text_ids[i:i + length] for i in range(0, len(self.text_ids), length)
@@ -118,7 +129,6 @@ def eval_data(cfg: ModelConfig, tokenizer, episodes: int = 6, frames: int = 8,
     Frames are `tick_gap` ticks apart so the scene moves between them; each episode has
     its own instruction (the source's list, cycled) and starts where the last one ended.
     """
-    from edge.model.dsdrive import pad_instruction
     from edge.sensors import preprocess
     from edge.sources import DEFAULT_INSTRUCTIONS, SyntheticSource
     source = SyntheticSource(seed=seed)
@@ -133,7 +143,7 @@ def eval_data(cfg: ModelConfig, tokenizer, episodes: int = 6, frames: int = 8,
                 source.next_frame()
             sensors.append(preprocess(source.next_frame(), rng))
         out.append(Episode(text, ids, mask, sensors))
-    return EvalData(out, tokenizer.encode(PERPLEXITY_TEXT), tokenizer.bos_id, seed)
+    return EvalData(out, tokenizer.encode(PERPLEXITY_TEXT), tokenizer.bos_id, seed, tokenizer)
 
 
 def calibration_feeds(cfg: ModelConfig, tokenizer, n: int, seed: int = 7):
@@ -145,18 +155,28 @@ def calibration_feeds(cfg: ModelConfig, tokenizer, n: int, seed: int = 7):
 
 # ----------------------------------------------------------------------------- the two sides
 
-def apply_repeat_penalty(logits: np.ndarray, generated: list[int], p: float) -> np.ndarray:
-    """logit / p if logit > 0 else logit * p over the set of generated ids (design.md)."""
-    out = logits.astype(np.float32, copy=True)
-    if generated and p != 1.0:
-        idx = np.array(sorted(set(generated)))
-        v = out[idx]
-        out[idx] = np.where(v > 0, v / p, v * p)
-    return out
+@dataclass
+class SideResults:
+    """Per-step outputs of one side over an EvalData."""
+    waypoints: list[np.ndarray] = field(default_factory=list)    # [5, 2] per step
+    p_end: list[float] = field(default_factory=list)
+    hidden: list[np.ndarray] = field(default_factory=list)       # [D] the heads read
+    frame_tokens: list[np.ndarray] = field(default_factory=list)  # [4, D] per frame
+    contexts: list[np.ndarray] = field(default_factory=list)     # per episode, [C, D]
+    reasoning: list[list[int]] = field(default_factory=list)     # per episode
+    text_hidden: list[np.ndarray] = field(default_factory=list)  # per text window, [n, D]
+
+    def add_step(self, waypoints, p_end: float, hidden, frame_tokens) -> None:
+        """One step's outputs, copied (a side may hand over views of its buffers)."""
+        self.waypoints.append(np.array(waypoints, np.float32))
+        self.p_end.append(float(p_end))
+        self.hidden.append(np.array(hidden, np.float32))
+        self.frame_tokens.append(np.array(frame_tokens, np.float32))
 
 
 class TorchSide:
-    """The fp32 PyTorch reference (edge.model.dsdrive.DSDrive)."""
+    """The fp32 PyTorch reference (edge.model.dsdrive.DSDrive), recomputing the whole
+    sequence every step: the oracle."""
 
     label = "PyTorch fp32"
 
@@ -187,6 +207,25 @@ class TorchSide:
             wp, end = self.model.heads(self.torch.from_numpy(hidden)[None])
         return wp[0].numpy(), end[0].numpy()
 
+    def run_episode(self, ep: Episode, data: EvalData, res: SideResults,
+                    say: Callable[[int], None]) -> None:
+        """Each step: [instruction ; kept frames] from position 0 through the backbone."""
+        stride = self.cfg.history.stride
+        instr = self.embed(ep.instruction_ids[0, :ep.n_instr])               # [n, D]
+        tokens = []
+        for i in range(len(ep.frames)):
+            say(i)
+            tokens.append(self.encode(ep.encoder_feeds(i)))
+            kept = kept_frames(i + 1, stride)
+            starts, _ = sequence_layout(ep.n_instr, kept)
+            seq = np.concatenate([instr] + [tokens[f] for f in kept], 0).astype(np.float32)
+            hidden = self.hidden(seq)
+            row = hidden[starts[kept[-1]] + TOKENS_PER_FRAME - 1]          # the newest's 4th
+            wp, end = self.heads(row)
+            res.add_step(wp, p_end_from_logits(end), row, tokens[-1])
+        frames = context_frames(len(ep.frames), stride, self.cfg.reasoning.context_frames)
+        res.contexts.append(hidden[context_rows(starts, frames)])
+
     def generate(self, context: np.ndarray, n: int, bos_id: int) -> list[int]:
         """n greedy tokens (EOS does not stop: agreement is counted over n)."""
         from edge.model.reasoning import generate
@@ -196,132 +235,91 @@ class TorchSide:
                         bos_id=bos_id, eos_id=-1, max_new_tokens=n,
                         repeat_penalty=self.cfg.reasoning.repeat_penalty)
 
+    def text_hidden(self, ids: list[int]) -> np.ndarray:
+        return self.hidden(self.embed(ids))
+
 
 class OrtSide:
-    """Stage graphs in onnxruntime, driven the way the runtime drives them."""
+    """Candidate stage files, driven as the runtime drives a bundle: runtime.stages.OrtStages
+    under runtime.driver's Planner and Reasoner. Each episode is one fresh history on both
+    sides: the P(end) reset is off here (P(end) is scored on its own), the other history
+    rules are the runtime's. Needs the EvalData's tokenizer (run_episode binds it)."""
 
     def __init__(self, paths: dict[str, Path], cfg: ModelConfig, table: np.ndarray,
                  label: str = "onnx", threads: int | None = None):
-        import onnxruntime as ort
-        so = ort.SessionOptions()
-        so.log_severity_level = 3
-        if threads:
-            so.intra_op_num_threads = threads
-        self.s = {n: ort.InferenceSession(str(paths[n]), so, providers=["CPUExecutionProvider"])
-                  for n in STAGES}
+        self.stages = OrtStages.from_files(cfg, paths, threads)
         self.cfg, self.label = cfg, label
         self.table = table                                  # [V, D] bundle dtype
-        bb, r = cfg.backbone, cfg.reasoning
-        # Preallocated caches; slots past the valid length keep stale values on purpose
-        # (the stages must ignore them, as the runtime relies on).
-        shape = (bb.n_layers, 1, bb.n_kv_heads, cfg.max_seq_len, bb.head_dim)
-        self.k, self.v = np.zeros(shape, np.float32), np.zeros(shape, np.float32)
-        r_shape = (r.n_layers, 1, r.n_kv_heads, r.max_seq_len, bb.dim // r.n_heads)
-        self.rk, self.rv = np.zeros(r_shape, np.float32), np.zeros(r_shape, np.float32)
-        self._rpast = 0
+        self._tokenizer = None
+        self.planner: Planner | None = None
+        self.reasoner: Reasoner | None = None
+        self._context = np.zeros((cfg.reasoning.context_frames * TOKENS_PER_FRAME,
+                                  cfg.backbone.dim), np.float32)
 
-    def encode(self, feeds):
-        return self.s["encoder"].run(None, feeds)[0][0]
+    def _bind(self, tokenizer) -> None:
+        """A Planner and a Reasoner for this tokenizer (once)."""
+        if tokenizer is None:
+            raise ValueError("OrtSide needs EvalData.tokenizer (eval_data sets it)")
+        if tokenizer is not self._tokenizer:
+            history = dataclasses.replace(self.cfg.history, end_threshold=1.0)  # P(end) <= 1
+            self.planner = Planner(self.stages, self.cfg, tokenizer, self.table, history=history)
+            self.reasoner = Reasoner(self.stages, self.cfg, tokenizer, self.table,
+                                     stop_at_eos=False)
+            self._tokenizer = tokenizer
 
-    def embed(self, ids) -> np.ndarray:
-        return self.table[np.asarray(ids, dtype=np.int64)].astype(np.float32)
-
-    def _cached(self, stage: str, cache_k: np.ndarray, cache_v: np.ndarray,
-                embeds: np.ndarray, past: int) -> tuple[np.ndarray, int]:
-        out, nk, nv = self.s[stage].run(None, {
-            "embeds": np.ascontiguousarray(embeds[None], np.float32),
-            "past_len": np.array([past], np.int64), "past_key": cache_k, "past_value": cache_v})
-        t = embeds.shape[0]
-        cache_k[:, :, :, past:past + t] = nk
-        cache_v[:, :, :, past:past + t] = nv
-        return out, past + t
-
-    def hidden(self, embeds: np.ndarray) -> np.ndarray:
-        """Full sequence [N, D] -> hidden [N, D], in chunks of <= 64 through the cache."""
-        out, past = [], 0
-        for start in range(0, embeds.shape[0], MAX_BACKBONE_T):
-            h, past = self._cached("backbone", self.k, self.v,
-                                   embeds[start:start + MAX_BACKBONE_T], past)
-            out.append(h[0])
-        return np.concatenate(out, 0)
-
-    def heads(self, hidden):
-        wp, end = self.s["plan_heads"].run(None, {"hidden": hidden[None].astype(np.float32)})
-        return wp[0], end[0]
-
-    def _reason_start(self, context: np.ndarray, bos_id: int) -> np.ndarray:
-        x = np.concatenate([context, self.embed([bos_id])], 0)
-        logits, self._rpast = self._cached("reason", self.rk, self.rv, x, 0)
-        return logits[0]
-
-    def _reason_next(self, token: int) -> np.ndarray:
-        logits, self._rpast = self._cached("reason", self.rk, self.rv,
-                                           self.embed([token]), self._rpast)
-        return logits[0]
+    def run_episode(self, ep: Episode, data: EvalData, res: SideResults,
+                    say: Callable[[int], None]) -> None:
+        self._bind(data.tokenizer)
+        self.planner.restart()
+        for i, sensors in enumerate(ep.frames):
+            say(i)
+            plan = self.planner.plan_inputs(sensors, ep.instruction)
+            res.add_step(plan.waypoints, plan.p_end, plan.hidden, plan.frame_tokens)
+        c = self.planner.context_rows(self._context)
+        res.contexts.append(self._context[:c].copy())
 
     def generate(self, context: np.ndarray, n: int, bos_id: int) -> list[int]:
-        p, out = self.cfg.reasoning.repeat_penalty, []
-        logits = self._reason_start(context, bos_id)
-        while True:
-            out.append(int(apply_repeat_penalty(logits, out, p).argmax()))
-            if len(out) == n:
-                return out
-            logits = self._reason_next(out[-1])
+        """n greedy tokens through the Reasoner (BOS: the tokenizer's, as bos_id)."""
+        if n <= 0:
+            return []
+        self.reasoner.start_rows(context, n)
+        while not self.reasoner.step():
+            pass
+        return self.reasoner.answer_ids()
 
     def forced(self, context: np.ndarray, tokens: list[int], bos_id: int) -> list[int]:
         """Greedy choice at each position when fed the reference's tokens."""
-        p, picks = self.cfg.reasoning.repeat_penalty, []
-        logits = self._reason_start(context, bos_id)
-        for i, tok in enumerate(tokens):
-            picks.append(int(apply_repeat_penalty(logits, tokens[:i], p).argmax()))
-            if i + 1 < len(tokens):
-                logits = self._reason_next(tok)
+        picks = []
+        self.reasoner.start_rows(context, len(tokens))
+        for t in tokens:
+            self.reasoner.step(force=t)
+            picks.append(self.reasoner.pick)
         return picks
+
+    def text_hidden(self, ids: list[int]) -> np.ndarray:
+        """Hidden states [n, D] of ids from position 0, through the cache in chunks."""
+        out = np.zeros((len(ids), self.cfg.backbone.dim), np.float32)
+        self.planner.restart()
+        self.planner.append_tokens(ids, hidden=out)
+        self.planner.restart()
+        return out
 
 
 # ----------------------------------------------------------------------------- running
 
-@dataclass
-class SideResults:
-    """Per-step outputs of one side over an EvalData."""
-    waypoints: list[np.ndarray] = field(default_factory=list)    # [5, 2] per step
-    p_end: list[float] = field(default_factory=list)
-    hidden: list[np.ndarray] = field(default_factory=list)       # [D] the heads read
-    frame_tokens: list[np.ndarray] = field(default_factory=list)  # [4, D] per frame
-    contexts: list[np.ndarray] = field(default_factory=list)     # per episode, [C, D]
-    reasoning: list[list[int]] = field(default_factory=list)     # per episode
-    text_hidden: list[np.ndarray] = field(default_factory=list)  # per text window, [n, D]
-
-
 def run_side(side, data: EvalData, reason_tokens: int,
              progress: Callable[[str], None] = lambda s: None) -> SideResults:
     """Every step of every episode through `side` (TorchSide or OrtSide)."""
-    cfg = side.cfg
     res = SideResults()
     for e_i, ep in enumerate(data.episodes):
-        instr = side.embed(ep.instruction_ids[0, :ep.n_instr])               # [n, D]
-        tokens = []
-        for i in range(len(ep.frames)):
-            progress(f"{side.label}: episode {e_i + 1}/{len(data.episodes)} frame {i + 1}")
-            tokens.append(side.encode(ep.encoder_feeds(i)))
-            res.frame_tokens.append(tokens[-1])
-            kept = kept_frames(i + 1, cfg.history.stride)
-            seq = np.concatenate([instr] + [tokens[f] for f in kept], 0).astype(np.float32)
-            hidden = side.hidden(seq)
-            wp, end = side.heads(hidden[-1])
-            res.waypoints.append(wp)
-            res.p_end.append(p_end_from_logits(end))
-            res.hidden.append(hidden[-1])
-        recent = kept[-cfg.reasoning.context_frames:]
-        rows = [ep.n_instr + TOKENS_PER_FRAME * kept.index(f) + j
-                for f in recent for j in range(TOKENS_PER_FRAME)]
-        res.contexts.append(hidden[rows])
+        side.run_episode(ep, data, res, lambda i: progress(
+            f"{side.label}: episode {e_i + 1}/{len(data.episodes)} frame {i + 1}"))
     if reason_tokens:
         for e_i, ctx in enumerate(res.contexts):
             progress(f"{side.label}: reasoning {e_i + 1}/{len(res.contexts)}")
             res.reasoning.append(side.generate(ctx, reason_tokens, data.bos_id))
     progress(f"{side.label}: perplexity text")
-    res.text_hidden = [side.hidden(side.embed(w)) for w in data.text_windows(cfg.max_seq_len)]
+    res.text_hidden = [side.text_hidden(w) for w in data.text_windows(text_window(side.cfg))]
     return res
 
 
@@ -355,7 +353,7 @@ def compare(ref: SideResults, cand: SideResults, data: EvalData, cfg: ModelConfi
     fr, fc = np.stack(ref.frame_tokens).reshape(-1, cfg.backbone.dim), \
         np.stack(cand.frame_tokens).reshape(-1, cfg.backbone.dim)
     fcos = (fr * fc).sum(-1) / (np.linalg.norm(fr, axis=-1) * np.linalg.norm(fc, axis=-1))
-    windows = data.text_windows(cfg.max_seq_len)
+    windows = data.text_windows(text_window(cfg))
     nll_r = _nll(ref.text_hidden, table, windows)
     nll_c = _nll(cand.text_hidden, table, windows)
     rep = {

@@ -6,7 +6,8 @@ through it, so the report measures the path that ships. A stage backend is any o
 with encode / backbone / plan / reason_step (runtime.stages.OrtStages; test doubles in
 runtime.testing).
 
-- `Planner.plan_tick(frame)`: the KV strategy (docs/design.md, sequence semantics). The
+- `Planner.plan_tick(frame)` (the loop) and `Planner.plan_inputs(sensors, instruction)`
+  (already preprocessed inputs: the accuracy report): the KV strategy (docs/design.md, sequence semantics). The
   instruction and the strided frames 0, 4, 8, ... (with their notices) stay in the
   backbone's KV cache; the newest frame, when off the stride, is computed against them
   as transient (its K/V written after the stable prefix, the prefix not advanced, so the
@@ -15,6 +16,11 @@ runtime.testing).
   against full recomputation because attention is causal and the prefix is stable.
 - `Reasoner`: one answer as a sequence of steps (a prefill of the context rows + BOS, then
   one token per decode step), greedy with the repeat penalty, resumable between ticks.
+  The report also runs it for exactly n tokens (stop_at_eos=False) and teacher-forced
+  (`step(force=token)`).
+
+Cache shapes and the most tokens a decoder call takes come from the stage I/O table
+(edge.contract.stage_specs) alone; the sequence rules from edge.history.
 """
 from __future__ import annotations
 
@@ -26,8 +32,8 @@ from typing import Callable
 import numpy as np
 
 from edge.config import TOKENS_PER_FRAME, HistoryConfig, ModelConfig
-from edge.contract import MAX_BACKBONE_T, max_reason_t, stage_specs
-from edge.history import History
+from edge.contract import ReasonPhase, Span, stage_specs
+from edge.history import History, apply_repeat_penalty, is_stable, pad_instruction
 from edge.sensors import Frame, Preprocessor
 from runtime.kvcache import KVCache
 from runtime.scheduler import ReasonState
@@ -36,12 +42,21 @@ from runtime.stages import StageError
 RESET_AFTER_FAULT = "restart after a stage fault"
 
 
+def cache_shape(cfg: ModelConfig, stage: str) -> tuple[int, ...]:
+    """(L, 1, KVH, S, hd): a decoder stage's past_key in the stage I/O table."""
+    return next(t.shape for t in stage_specs(cfg)[stage].inputs if t.name == "past_key")
+
+
+def max_call_tokens(cfg: ModelConfig, stage: str) -> int:
+    """The most tokens one call of a decoder stage takes (the table's bound on its T)."""
+    return stage_specs(cfg)[stage].dynamic["T"][1]
+
+
 def _timed(clock, spans: list, name: str, fn, *args):
     t0 = clock()
     out = fn(*args)
     spans.append((name, t0, clock()))
     return out
-
 
 
 # --- planning --------------------------------------------------------------------------
@@ -53,8 +68,11 @@ class PlanResult:
     frame_index: int                # in the current history
     reset: str | None               # reset applied before this step (edge.history reason)
     attended: int                   # tokens the newest frame's last token saw (itself included)
-    spans: list                     # (stage, start s, end s)
+    spans: list                     # (Span, start s, end s)
     note: str | None = None         # something the log should say (instruction truncated)
+    # Views of the Planner's buffers, valid until its next step (copy what you keep):
+    hidden: np.ndarray | None = None        # [D] the final-norm row the heads read
+    frame_tokens: np.ndarray | None = None  # [4, D] the encoder's output for this frame
 
 
 class Planner:
@@ -69,9 +87,9 @@ class Planner:
         # edge.sensors.Preprocessor (one thread unless told), or what a test passes
         self.preprocess = preprocess or Preprocessor(threads=1)
         self.hcfg = history or cfg.history
-        specs = stage_specs(cfg)
-        self.cache = KVCache(specs["backbone"].inputs[2].shape)       # (L, 1, KVH, S, hd)
-        self.encoder_inputs = specs["encoder"].inputs
+        self.cache = KVCache(cache_shape(cfg, "backbone"))         # (L, 1, KVH, S, hd)
+        self.max_t = max_call_tokens(cfg, "backbone")              # a prefill chunk, tokens
+        self.encoder_inputs = stage_specs(cfg)["encoder"].inputs
         self.history = History(self.hcfg)
         d, h = cfg.backbone.dim, self.hcfg
         self.n_stable_slots = (h.max_frames - 1) // h.stride + 1
@@ -80,7 +98,10 @@ class Planner:
         self.frame_hidden = np.zeros((self.n_stable_slots + 1, TOKENS_PER_FRAME, d), np.float32)
         self.instruction_ids = np.zeros((1, h.max_instruction_tokens), np.int64)
         self.instruction_mask = np.zeros((1, h.max_instruction_tokens), np.int64)
-        self._rows = np.zeros((max(h.max_instruction_tokens, h.max_notice_tokens), d), np.float32)
+        # the encoder's feeds: the sensors of the frame (updated per step) + the instruction
+        self._feeds = {"instruction_ids": self.instruction_ids,
+                       "instruction_mask": self.instruction_mask}
+        self._rows = np.zeros((self.max_t, d), np.float32)   # embeddings of one chunk (T, D)
         self._prefix: tuple[str, int] | None = None    # instruction whose K/V fill [0, n)
         self._broken: str | None = None    # why the next frame must start afresh
         self._note: str | None = None
@@ -105,33 +126,39 @@ class Planner:
 
     def plan_tick(self, frame: Frame) -> PlanResult:
         """Plan for one (valid) frame: the waypoints and P(end) of the newest frame."""
+        spans: list = []
+        sensors = _timed(self.clock, spans, Span.PREPROCESS, self.preprocess, frame, self.rng)
+        notice = self.tok.encode(frame.notice) if frame.notice else None
+        return self.plan_inputs(sensors, frame.instruction, notice, spans)
+
+    def plan_inputs(self, sensors: dict[str, np.ndarray], instruction: str,
+                    notice_ids: list[int] | None = None, spans: list | None = None) -> PlanResult:
+        """Plan for one frame given its preprocessed sensors (the encoder's inputs but the
+        instruction's, as edge.sensors.preprocess returns them; read, not kept)."""
+        spans = [] if spans is None else spans
         forced, self._note = None, None
         if self._broken:
             forced = self._broken
             self.restart(zero=True)
-        spans: list = []
-        notice = self.tok.encode(frame.notice) if frame.notice else None
-        index, reset = self.history.start_frame(frame.instruction, notice)
+        index, reset = self.history.start_frame(instruction, notice_ids)
         reset = reset or forced
         self._broken = RESET_AFTER_FAULT        # until this step completes
         if index == 0:
-            self._begin_sequence(frame.instruction, spans)
-        inputs = _timed(self.clock, spans, "preprocess", self.preprocess, frame, self.rng)
-        inputs["instruction_ids"] = self.instruction_ids
-        inputs["instruction_mask"] = self.instruction_mask
-        tokens = _timed(self.clock, spans, "encode", self.stages.encode, inputs)     # (4, D)
-        stable = index % self.hcfg.stride == 0
+            self._begin_sequence(instruction, spans)
+        self._feeds.update(sensors)
+        tokens = _timed(self.clock, spans, Span.ENCODE, self.stages.encode, self._feeds)  # (4, D)
+        stable = is_stable(index, self.hcfg.stride)
         past = self.cache.length
-        hidden, new_k, new_v = _timed(self.clock, spans, "backbone", self.stages.backbone,
+        hidden, new_k, new_v = _timed(self.clock, spans, Span.BACKBONE, self.stages.backbone,
                                       tokens, past, self.cache)                  # (4, D)
         self.cache.commit(past, new_k, new_v, keep=stable)
-        slot = index // self.hcfg.stride if stable else self.n_stable_slots
+        slot = self._slot(index)
         self.frame_hidden[slot] = hidden
         # A notice after a transient frame cannot reach this step's outputs (causal) and
         # leaves the sequence with its frame, so only a strided frame's notice is computed.
         if stable and self.history.notice_of(index):
-            self._append_tokens(self.history.notice_of(index), "notice", spans)
-        waypoints, p_end = _timed(self.clock, spans, "plan", self.stages.plan,
+            self.append_tokens(self.history.notice_of(index), Span.NOTICE, spans)
+        waypoints, p_end = _timed(self.clock, spans, Span.PLAN, self.stages.plan,
                                   self.frame_hidden[slot, -1])
         waypoints = np.array(waypoints, dtype=np.float32)
         if not (np.isfinite(waypoints).all() and math.isfinite(p_end)):
@@ -139,7 +166,12 @@ class Planner:
         self.history.finish_frame(p_end)
         self._broken = None
         return PlanResult(waypoints, p_end, index, reset, past + TOKENS_PER_FRAME, spans,
-                          self._note)
+                          self._note, self.frame_hidden[slot, -1], tokens)
+
+    def _slot(self, index: int) -> int:
+        """frame_hidden's slot of a frame in the sequence (an off-stride one is the newest)."""
+        return index // self.hcfg.stride if is_stable(index, self.hcfg.stride) \
+            else self.n_stable_slots
 
     def _begin_sequence(self, instruction: str, spans: list) -> None:
         """A fresh history: keep the instruction's K/V if it is the same text, else prefill."""
@@ -153,48 +185,45 @@ class Planner:
                           f"tokens (as the reference model does)")
         self._prefix = None
         self.cache.reset(0)
-        self.instruction_ids.fill(0)
-        self.instruction_mask.fill(0)
-        self.instruction_ids[0, :len(ids)] = ids
-        self.instruction_mask[0, :len(ids)] = 1
+        pad_instruction(ids, self.hcfg.max_instruction_tokens,
+                        out=(self.instruction_ids, self.instruction_mask))
         if ids:
-            self._append_tokens(ids, "prefill", spans)
+            self.append_tokens(ids, Span.PREFILL, spans)
         self._prefix = (instruction, len(ids))
 
-    def _append_tokens(self, ids: list[int], name: str, spans: list) -> None:
-        """Embed token ids and keep them in the cache, up to 64 tokens a backbone call."""
-        rows = self._rows[:len(ids)]
-        for i, t in enumerate(ids):
-            rows[i] = self.embeddings[t]                 # fp16 tables are widened here
-        for s in range(0, len(ids), MAX_BACKBONE_T):
-            chunk = rows[s:s + MAX_BACKBONE_T]
+    def append_tokens(self, ids: list[int], name: str = Span.PREFILL, spans: list | None = None,
+                      hidden: np.ndarray | None = None) -> None:
+        """Embed token ids and keep them in the cache after its stable prefix, up to max_t
+        tokens a backbone call (timed as `name` into spans). hidden [len(ids), D]: filled
+        with their final-norm hidden states when given (the report's perplexity text)."""
+        spans = [] if spans is None else spans
+        for s in range(0, len(ids), self.max_t):
+            chunk = ids[s:s + self.max_t]
+            rows = self._rows[:len(chunk)]
+            for i, t in enumerate(chunk):
+                rows[i] = self.embeddings[t]             # fp16 tables are widened here
             past = self.cache.length
-            _, new_k, new_v = _timed(self.clock, spans, name, self.stages.backbone,
-                                     chunk, past, self.cache)
+            out, new_k, new_v = _timed(self.clock, spans, name, self.stages.backbone,
+                                       rows, past, self.cache)
             self.cache.commit(past, new_k, new_v, keep=True)
+            if hidden is not None:
+                hidden[s:s + len(chunk)] = out
 
     def context_rows(self, out: np.ndarray) -> int:
         """Write the reasoning context (4 hidden rows of each of the newest context_frames
-        frames of the sequence, oldest first) into out[:C]; return C. Valid right after
-        a successful plan_tick."""
-        n, stride = self.history.n_frames, self.hcfg.stride
-        if n == 0:
-            return 0
-        slots = list(range((n - 1) // stride + 1))
-        if (n - 1) % stride:
-            slots.append(self.n_stable_slots)
-        take = slots[-self.cfg.reasoning.context_frames:]
-        for j, slot in enumerate(take):
-            out[j * TOKENS_PER_FRAME:(j + 1) * TOKENS_PER_FRAME] = self.frame_hidden[slot]
-        return len(take) * TOKENS_PER_FRAME
+        frames of the sequence, oldest first: edge.history.context_frames) into out[:C];
+        return C. Valid right after a successful plan_tick."""
+        frames = self.history.context(self.cfg.reasoning.context_frames)
+        for j, f in enumerate(frames):
+            out[j * TOKENS_PER_FRAME:(j + 1) * TOKENS_PER_FRAME] = self.frame_hidden[self._slot(f)]
+        return len(frames) * TOKENS_PER_FRAME
 
     def warm_up(self) -> None:
         """Run every planning stage once at its largest shapes, then forget it all."""
         ins = {t.name: np.zeros(t.shape, t.dtype) for t in self.encoder_inputs}
         self.stages.encode(ins)
-        s, d = self.cache.slots, self.cfg.backbone.dim
-        for t, past in ((MAX_BACKBONE_T, 0), (MAX_BACKBONE_T, s - MAX_BACKBONE_T),
-                        (TOKENS_PER_FRAME, s - TOKENS_PER_FRAME)):
+        s, d, t_max = self.cache.slots, self.cfg.backbone.dim, self.max_t
+        for t, past in ((t_max, 0), (t_max, s - t_max), (TOKENS_PER_FRAME, s - TOKENS_PER_FRAME)):
             self.stages.backbone(np.zeros((t, d), np.float32), past, self.cache)
         self.stages.plan(np.zeros(d, np.float32))
         self.restart(zero=True)
@@ -203,21 +232,28 @@ class Planner:
 # --- reasoning -------------------------------------------------------------------------
 
 class Reasoner:
-    """One answer at a time, one step per call; preallocated, resumable across ticks."""
+    """One answer at a time, one step per call; preallocated, resumable across ticks.
 
-    def __init__(self, stages, cfg: ModelConfig, tokenizer, embeddings: np.ndarray):
+    stop_at_eos=False: EOS is a token like any other, so an answer runs to its token
+    limit (the report counts agreement over exactly n tokens)."""
+
+    def __init__(self, stages, cfg: ModelConfig, tokenizer, embeddings: np.ndarray, *,
+                 stop_at_eos: bool = True):
         self.stages, self.cfg, self.tok, self.embeddings = stages, cfg, tokenizer, embeddings
         r, d, v = cfg.reasoning, cfg.backbone.dim, cfg.backbone.vocab_size
         self.max_new, self.penalty = r.max_new_tokens, r.repeat_penalty
-        self.cache = KVCache(stage_specs(cfg)["reason"].inputs[2].shape)   # (Lr, 1, KVHr, Sr, hdr)
-        self._context = np.zeros((max_reason_t(cfg), d), np.float32)        # rows + BOS
+        self.stop_at_eos = stop_at_eos
+        self.cache = KVCache(cache_shape(cfg, "reason"))                  # (Lr, 1, KVHr, Sr, hdr)
+        self._context = np.zeros((max_call_tokens(cfg, "reason"), d), np.float32)  # rows + BOS
         self._row = np.zeros((1, d), np.float32)                             # last token's embedding
         self._logits = np.zeros(v, np.float32)
         self._ids = np.zeros(max(self.max_new, 1), np.int64)
         self._unique = np.zeros(max(self.max_new, 1), np.int64)
         self._seen = np.zeros(v, bool)
         self._n_context = self.n_tokens = self._n_unique = 0
-        self.phase = "idle"                  # 'idle' | 'prefill' | 'decode'
+        self.limit = self.max_new            # tokens this answer may have (<= max_new)
+        self.pick = -1                       # the last step's greedy choice (after the penalty)
+        self.phase = ReasonPhase.IDLE
         self.started_tick = -1
         self.started_s = 0.0
         self.compute_s = 0.0
@@ -230,44 +266,55 @@ class Reasoner:
 
     @property
     def state(self) -> ReasonState:
-        return ReasonState(self.phase, self.n_tokens, self.max_new)
+        return ReasonState(self.phase, self.n_tokens, self.limit)
 
     @property
     def active(self) -> bool:
-        return self.phase != "idle"
+        return self.phase != ReasonPhase.IDLE
 
     def start(self, planner: Planner, tick: int, now_s: float, why: str) -> None:
         """Snapshot the context of the tick just planned; the answer starts with a prefill."""
-        c = planner.context_rows(self._context)
+        self._begin(planner.context_rows(self._context), self.max_new)
+        self.started_tick, self.started_s, self.why = tick, now_s, why
+
+    def start_rows(self, rows: np.ndarray, max_tokens: int | None = None) -> None:
+        """Start an answer from given context rows [C, D] (what Planner.context_rows wrote
+        at some step), for at most max_tokens tokens (default and cap: max_new_tokens)."""
+        c = rows.shape[0]
+        self._context[:c] = rows
+        self._begin(c, self.max_new if max_tokens is None else min(max_tokens, self.max_new))
+        self.started_tick, self.started_s, self.why = -1, 0.0, ""
+
+    def _begin(self, c: int, limit: int) -> None:
         self._context[c] = self.embeddings[self.tok.bos_id]
         self._n_context = c + 1
         self.cache.reset(0)
         self._seen[self._unique[:self._n_unique]] = False
         self.n_tokens = self._n_unique = 0
-        self.phase = "prefill" if self.max_new > 0 else "idle"
-        self.started_tick, self.started_s, self.compute_s, self.why = tick, now_s, 0.0, why
+        self.limit, self.pick, self.compute_s = limit, -1, 0.0
+        self.phase = ReasonPhase.PREFILL if limit > 0 else ReasonPhase.IDLE
 
     def abort(self) -> None:
-        self.phase = "idle"
+        self.phase = ReasonPhase.IDLE
 
-    def step(self) -> bool:
-        """Run one step (prefill or decode); True when the answer is complete."""
-        if self.phase == "prefill":
+    def step(self, force: int | None = None) -> bool:
+        """Run one step (prefill or decode); True when the answer is complete. The greedy
+        choice (argmax after the repeat penalty) is `pick`; it continues the answer unless
+        `force` gives the token to continue with (teacher forcing)."""
+        if self.phase == ReasonPhase.PREFILL:
             embeds, past = self._context[:self._n_context], 0
-        elif self.phase == "decode":
+        elif self.phase == ReasonPhase.DECODE:
             embeds, past = self._row, self.cache.length
         else:
             raise RuntimeError("no answer in progress")
         logits, new_k, new_v = self.stages.reason_step(embeds, past, self.cache)
         self.cache.commit(past, new_k, new_v, keep=True)
         np.copyto(self._logits, logits)
-        if self._n_unique and self.penalty != 1.0:        # CTRL-style, generated ids only
-            ids = self._unique[:self._n_unique]
-            picked = self._logits[ids]
-            self._logits[ids] = np.where(picked > 0, picked / self.penalty, picked * self.penalty)
-        token = int(np.argmax(self._logits))
-        if token == self.tok.eos_id:
-            self.phase = "idle"
+        apply_repeat_penalty(self._logits, self._unique[:self._n_unique], self.penalty)
+        self.pick = int(np.argmax(self._logits))
+        token = self.pick if force is None else int(force)
+        if self.stop_at_eos and token == self.tok.eos_id:
+            self.phase = ReasonPhase.IDLE
             return True
         self._ids[self.n_tokens] = token
         self.n_tokens += 1
@@ -275,11 +322,11 @@ class Reasoner:
             self._seen[token] = True
             self._unique[self._n_unique] = token
             self._n_unique += 1
-        if self.n_tokens >= self.max_new:
-            self.phase = "idle"
+        if self.n_tokens >= self.limit:
+            self.phase = ReasonPhase.IDLE
             return True
         self._row[0] = self.embeddings[token]
-        self.phase = "decode"
+        self.phase = ReasonPhase.DECODE
         return False
 
     def answer_ids(self) -> list[int]:
@@ -290,10 +337,10 @@ class Reasoner:
         d = self.cfg.backbone.dim
         t0 = clock()
         self.stages.reason_step(np.zeros((self._context.shape[0], d), np.float32), 0, self.cache)
-        measure("prefill", clock() - t0)
+        measure(ReasonPhase.PREFILL, clock() - t0)
         for i in range(decode_steps):
             t0 = clock()
             self.stages.reason_step(self._row, self.cache.slots - 1 - i, self.cache)
-            measure("decode", clock() - t0)
+            measure(ReasonPhase.DECODE, clock() - t0)
         self.cache.reset(0, zero=True)
-        self.phase = "idle"
+        self.phase = ReasonPhase.IDLE

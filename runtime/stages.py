@@ -21,7 +21,7 @@ import numpy as np
 from edge.heads import p_end_from_logits
 from edge.files import read_buffer, read_bytes
 from edge.contract import MAX_BACKBONE_T, STAGES, max_reason_t, stage_specs
-from runtime.bundle import (NPZ_ERRORS, Bundle, BundleError, NpzReader, _first_line,
+from runtime.bundle import (NPZ_ERRORS, Bundle, BundleError, NpzReader, StageEntry, _first_line,
                             check_session_io, onnx_external_locations_in)
 
 METHODS = ("encode", "backbone", "plan", "reason_step")      # interface, in tick order
@@ -167,11 +167,31 @@ class OrtStages:
         if self.intra_threads < rt.intra_op_threads:
             self.notes.append(f"intra-op threads capped at this host's {cores} cores "
                               f"(profile asks {rt.intra_op_threads})")
+        self._open(ort, bundle.stages)
+
+    @classmethod
+    def from_files(cls, cfg, paths: dict[str, Path], threads: int | None = None) -> "OrtStages":
+        """The four stages from stage files outside a bundle (the quantizer's candidates,
+        which the accuracy report drives): the CPU provider, `threads` intra-op threads
+        (None: onnxruntime's default), each session checked against edge.contract's table."""
+        import onnxruntime as ort
+        self = cls.__new__(cls)
+        self.bundle, self.cfg = None, cfg
+        self.providers, self.unavailable = ["CPUExecutionProvider"], []
+        self.provider_options, self.notes = [{}], []
+        self.intra_threads, self.inter_threads = threads, 1
+        specs = stage_specs(cfg)
+        self._open(ort, {n: StageEntry(n, Path(paths[n]), "", {}, specs[n].inputs,
+                                       specs[n].outputs, ()) for n in STAGES})
+        return self
+
+    def _open(self, ort, entries) -> None:
+        """A session, its I/O checked, and its bound buffers for each stage entry."""
         self.sessions = {}
         self._bound = {}
         max_t = {"encoder": 0, "backbone": MAX_BACKBONE_T, "plan_heads": 0,
                  "reason": max_reason_t(self.cfg)}
-        for name, entry in bundle.stages.items():
+        for name, entry in entries.items():
             sess = self._session(ort, entry, fixed=name in FIXED_SHAPE_STAGES)
             check_session_io(entry, sess)
             self.sessions[name] = sess

@@ -13,7 +13,7 @@ from torch import nn
 
 from edge.config import N_WAYPOINTS, TOKENS_PER_FRAME, HistoryConfig, ModelConfig
 from edge.heads import p_end_from_logits
-from edge.history import History
+from edge.history import History, context_rows, pad_instruction, sequence_layout
 from edge.model.llama import LlamaBackbone
 from edge.model.qformer import QFormer
 from edge.model.reasoning import ReasoningHead, generate
@@ -71,16 +71,6 @@ class DSDrive(nn.Module):
                         max_new_tokens=r.max_new_tokens, repeat_penalty=r.repeat_penalty)
 
 
-def pad_instruction(ids: list[int], length: int) -> tuple[np.ndarray, np.ndarray]:
-    """Token ids cut to `length` -> (ids [1, length] int64, mask [1, length] int64)."""
-    ids = list(ids)[:length]
-    out = np.zeros((1, length), dtype=np.int64)
-    mask = np.zeros((1, length), dtype=np.int64)
-    out[0, :len(ids)] = ids
-    mask[0, :len(ids)] = 1
-    return out, mask
-
-
 @dataclass
 class StepResult:
     waypoints: np.ndarray          # [5, 2] m, the newest frame's
@@ -124,27 +114,24 @@ class ReferenceAgent:
         self.frame_tokens[index] = self.model.encode_frame(
             sensors, torch.from_numpy(ids), torch.from_numpy(mask))[0]
         kept = self.history.kept()
-        parts, head_pos, frame_rows = [self.model.embed_tokens(self.instr_ids)], 0, {}
-        length = len(self.instr_ids)
+        notices = {f: self.history.notice_of(f) for f in kept if self.history.notice_of(f)}
+        starts, length = sequence_layout(len(self.instr_ids), kept, notices)
+        parts = [self.model.embed_tokens(self.instr_ids)]
         for f in kept:
             parts.append(self.frame_tokens[f])
-            frame_rows[f] = range(length, length + TOKENS_PER_FRAME)
-            length += TOKENS_PER_FRAME
-            head_pos = length - 1
-            if self.history.notice_of(f):
-                parts.append(self.model.embed_tokens(self.history.notice_of(f)))
-                length += len(self.history.notice_of(f))
+            if f in notices:
+                parts.append(self.model.embed_tokens(notices[f]))
         embeds = torch.cat(parts, 0)[None]                       # [1, S, D]
         hidden = self.model.llm_model(embeds)[0]                  # [S, D]
+        head_pos = starts[kept[-1]] + TOKENS_PER_FRAME - 1        # the newest frame's 4th token
         wp, end_logits = self.model.heads(hidden[head_pos][None])
         p_end = p_end_from_logits(end_logits.numpy())
         result = StepResult(waypoints=wp[0].numpy(), p_end=p_end, hidden=hidden[head_pos].numpy(),
                             frame_index=index, kept=kept, reset_reason=reset,
                             sequence_length=length)
         if reason:
-            recent = kept[-self.cfg.reasoning.context_frames:]
-            context = torch.cat([hidden[list(frame_rows[f])] for f in recent], 0)
-            result.reasoning_ids = self.model.reason(context, self.tok.bos_id, self.tok.eos_id)
+            rows = context_rows(starts, self.history.context(self.cfg.reasoning.context_frames))
+            result.reasoning_ids = self.model.reason(hidden[rows], self.tok.bos_id, self.tok.eos_id)
             result.reasoning_text = self.tok.decode(result.reasoning_ids)
         self.history.finish_frame(p_end)
         return result

@@ -10,6 +10,7 @@ from collections.abc import Callable, Iterable
 
 import torch
 
+from edge import history
 from edge.config import ReasoningConfig
 from edge.model.llama import DecoderStack
 
@@ -27,15 +28,11 @@ class ReasoningHead(DecoderStack):
 
 def apply_repeat_penalty(logits: torch.Tensor, generated_ids: Iterable[int],
                          p: float) -> torch.Tensor:
-    """CTRL-style penalty on the set of ids: logit / p if logit > 0 else logit * p.
-    logits [V]; returns a new tensor (the input is left as it was)."""
-    ids = sorted(set(generated_ids))
-    out = logits.clone()
-    if ids and p != 1.0:
-        idx = torch.tensor(ids, dtype=torch.long, device=logits.device)
-        picked = out[idx]
-        out[idx] = torch.where(picked > 0, picked / p, picked * p)
-    return out
+    """The decoder's repeat penalty (edge.history.apply_repeat_penalty, the one rule the
+    runtime applies too) on logits [V]; returns a new tensor, the input left as it was."""
+    out = history.apply_repeat_penalty(logits.detach().cpu().numpy().copy(),
+                                       list(generated_ids), p)
+    return torch.from_numpy(out).to(logits.device)
 
 
 @torch.no_grad()
