@@ -1,7 +1,10 @@
 """The LMDrive history rules: stride, newest frame, and the three resets."""
+import numpy as np
+
 from edge.config import HistoryConfig
 from edge.history import (RESET_END, RESET_INSTRUCTION, RESET_MAX_FRAMES, History,
-                          kept_frames)
+                          apply_repeat_penalty, context_frames, context_rows, kept_frames,
+                          pad_instruction, sequence_layout)
 
 
 def test_kept_frames_stride_plus_newest():
@@ -58,3 +61,32 @@ def test_notice_budget_is_shared_by_the_history():
     assert h.notice_of(0) == [1, 2, 3] and h.notice_of(1) == [4, 5]
     h.start_frame("y")
     assert h.notice_of(0) == [] and h.notice_tokens_used == 0
+
+
+def test_context_is_the_newest_kept_frames_oldest_first():
+    assert context_frames(0, 4, 4) == []
+    assert context_frames(3, 4, 4) == [0, 2]                  # shorter history: fewer
+    assert context_frames(14, 4, 4) == [4, 8, 12, 13]         # 13 is the transient newest
+    assert context_frames(13, 4, 2) == [8, 12]
+
+
+def test_layout_rows_follow_instruction_frames_and_notices():
+    starts, length = sequence_layout(5, [0, 4, 6], {4: [7, 7]})
+    assert starts == {0: 5, 4: 9, 6: 15} and length == 19     # frame 4's notice: rows 13, 14
+    assert context_rows(starts, [4, 6]) == [9, 10, 11, 12, 15, 16, 17, 18]
+
+
+def test_instruction_is_cut_and_padded_with_a_mask():
+    ids, mask = pad_instruction(list(range(1, 80)), 64)
+    assert ids.shape == mask.shape == (1, 64) and ids.dtype == mask.dtype == np.int64
+    assert ids[0, -1] == 64 and mask.sum() == 64
+    out = (np.full((1, 4), 9, np.int64), np.full((1, 4), 9, np.int64))
+    ids, mask = pad_instruction([3, 5], 4, out=out)
+    assert ids is out[0] and ids.tolist() == [[3, 5, 0, 0]] and mask.tolist() == [[1, 1, 0, 0]]
+
+
+def test_repeat_penalty_covers_the_set_of_generated_ids():
+    logits = np.array([2.0, -2.0, 0.5, 3.0], np.float32)
+    got = apply_repeat_penalty(logits, [0, 1, 0], 2.0)        # 0 twice: penalised once
+    assert got is logits and logits.tolist() == [1.0, -4.0, 0.5, 3.0]
+    assert apply_repeat_penalty(logits, np.array([], np.int64), 2.0).tolist() == [1.0, -4.0, 0.5, 3.0]
