@@ -7,8 +7,9 @@ is off the stride (transient: it leaves the sequence at the next tick).
 One function per rule, each used by the eager reference (edge.model), the stage driver
 (runtime.driver) and the accuracy report: which frames are in the sequence
 (`kept_frames`, `is_stable`), where their rows are (`sequence_layout`), which frames are
-the reasoning context (`context_frames`, and their rows `context_rows`), the instruction's padded ids
-(`pad_instruction`) and the decoder's repeat penalty (`apply_repeat_penalty`).
+the reasoning context (`context_frames`; their rows in a recomputed sequence:
+`context_rows`), the instruction's padded ids (`pad_instruction`) and the decoder's
+repeat penalty (`apply_repeat_penalty`).
 """
 from __future__ import annotations
 
@@ -47,7 +48,8 @@ def context_frames(n_frames: int, stride: int, count: int) -> list[int]:
 
 
 def sequence_layout(n_instruction: int, kept: Sequence[int],
-                    notices: Mapping[int, Sequence[int]] | None = None) -> tuple[dict[int, int], int]:
+                    notices: Mapping[int, Sequence[int]] | None = None
+                    ) -> tuple[dict[int, int], int]:
     """Where each kept frame's 4 tokens start in `[instruction] [frame] [its notice] ...`
     (positions contiguous from 0), and the sequence length. For full recomputation."""
     starts, length = {}, n_instruction
@@ -64,7 +66,8 @@ def context_rows(starts: Mapping[int, int], frames: Sequence[int]) -> list[int]:
 
 
 def pad_instruction(ids: Sequence[int], length: int,
-                    out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    out: tuple[np.ndarray, np.ndarray] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Token ids cut to `length` -> (ids [1, length] int64, mask [1, length] int64), the
     encoder's instruction inputs (padding is masked). `out`: arrays to fill in place."""
     ids = list(ids)[:length]

@@ -7,13 +7,14 @@ with encode / backbone / plan / reason_step (runtime.stages.OrtStages; test doub
 runtime.testing).
 
 - `Planner.plan_tick(frame)` (the loop) and `Planner.plan_inputs(sensors, instruction)`
-  (already preprocessed inputs: the accuracy report): the KV strategy (docs/design.md, sequence semantics). The
-  instruction and the strided frames 0, 4, 8, ... (with their notices) stay in the
-  backbone's KV cache; the newest frame, when off the stride, is computed against them
-  as transient (its K/V written after the stable prefix, the prefix not advanced, so the
-  next frame overwrites them). Resets (edge.history) shrink the cache to the instruction
-  (same text: its K/V are reused) or clear it and prefill the new instruction. Exact
-  against full recomputation because attention is causal and the prefix is stable.
+  (already preprocessed inputs: the accuracy report): the KV strategy (docs/design.md,
+  sequence semantics). The instruction and the strided frames 0, 4, 8, ... (with their
+  notices) stay in the backbone's KV cache; the newest frame, when off the stride, is
+  computed against them as transient (its K/V written after the stable prefix, the
+  prefix not advanced, so the next frame overwrites them). Resets (edge.history) shrink
+  the cache to the instruction (same text: its K/V are reused) or clear it and prefill
+  the new instruction. Exact against full recomputation because attention is causal and
+  the prefix is stable.
 - `Reasoner`: one answer as a sequence of steps (a prefill of the context rows + BOS, then
   one token per decode step), greedy with the repeat penalty, resumable between ticks.
   The report also runs it for exactly n tokens (stop_at_eos=False) and teacher-forced

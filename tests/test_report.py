@@ -51,7 +51,7 @@ class Recompute:
         return out[0]
 
     def hidden(self, embeds):                                 # [N, D] -> [N, D]
-        k, v = np.zeros(self.shape["backbone"], np.float32), np.zeros(self.shape["backbone"], np.float32)
+        k, v = (np.zeros(self.shape["backbone"], np.float32) for _ in range(2))
         return np.concatenate([self._run("backbone", embeds[s:s + 64], s, k, v)
                                for s in range(0, len(embeds), 64)])
 
@@ -72,7 +72,7 @@ class Recompute:
     def answer(self, context, bos_id, n, forced=None):
         """n greedy picks; fed the picks, or `forced` tokens (teacher forcing)."""
         p, picks, fed = self.cfg.reasoning.repeat_penalty, [], []
-        k, v = np.zeros(self.shape["reason"], np.float32), np.zeros(self.shape["reason"], np.float32)
+        k, v = (np.zeros(self.shape["reason"], np.float32) for _ in range(2))
         x, past = np.concatenate([context, self.table[[bos_id]].astype(np.float32)]), 0
         while len(picks) < n:
             logits = self._run("reason", x, past, k, v)
@@ -120,7 +120,8 @@ def test_candidate_side_agrees_with_a_recomputation_of_the_same_graphs(setup, va
             np.testing.assert_allclose(got.frame_tokens[step], tokens[i], atol=1e-6, err_msg=where)
             step += 1
         assert got.contexts[e].shape == context.shape == (4 * TOKENS_PER_FRAME, TINY.backbone.dim)
-        np.testing.assert_allclose(got.contexts[e], context, atol=1e-4 * float(np.abs(context).max()))
+        np.testing.assert_allclose(got.contexts[e], context,
+                                   atol=1e-4 * float(np.abs(context).max()))
         want = oracle.answer(context, tok.bos_id, REASON_TOKENS)
         assert got.reasoning[e] == want, f"episode {e}"
         assert len(want) == REASON_TOKENS                      # EOS did not stop it
