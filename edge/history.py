@@ -80,6 +80,12 @@ def pad_instruction(ids: Sequence[int], length: int,
     return padded, mask
 
 
+def penalised_values(v, p: float, where=np.where):
+    """The CTRL-style rule on penalised logits: v / p where v > 0, else v * p. `where` is
+    np.where here, torch.where for the reference and training (same arithmetic)."""
+    return where(v > 0, v / p, v * p)
+
+
 def apply_repeat_penalty(logits: np.ndarray, generated: Iterable[int] | np.ndarray,
                          p: float) -> np.ndarray:
     """The decoder's CTRL-style repeat penalty, in place on logits [V] (returned): over
@@ -87,8 +93,7 @@ def apply_repeat_penalty(logits: np.ndarray, generated: Iterable[int] | np.ndarr
     if logit > 0 else logit * p. Repeated ids count once (one fancy-indexed write)."""
     idx = np.fromiter(generated, np.int64) if not isinstance(generated, np.ndarray) else generated
     if idx.size and p != 1.0:
-        picked = logits[idx]
-        logits[idx] = np.where(picked > 0, picked / p, picked * p)
+        logits[idx] = penalised_values(logits[idx], p)
     return logits
 
 

@@ -155,7 +155,7 @@ class OrtStages:
         self.providers, self.unavailable = choose_providers(list(rt.providers),
                                                             ort.get_available_providers())
         opts = {PROVIDER_ALIASES.get(k.lower(), k): dict(v)
-                for k, v in (getattr(rt, "provider_options", None) or {}).items()}
+                for k, v in rt.provider_options.items()}
         self.provider_options = [opts.get(p, {}) for p in self.providers]
         cores = host_cores or os.cpu_count() or 1
         self.intra_threads = max(1, min(int(rt.intra_op_threads), cores))

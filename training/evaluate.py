@@ -8,7 +8,7 @@ from edge.answer import parse_waypoints
 from edge.drive import constant_velocity_waypoints
 from edge.heads import p_end_from_logits
 from edge.model.dsdrive import DSDrive
-from training.fit import Dataset, answer_inputs, seen_before
+from training.fit import Dataset, answer_inputs, penalised, seen_before
 
 
 @torch.no_grad()
@@ -56,7 +56,7 @@ def teacher_forced_accuracy(model: DSDrive, data: Dataset, bos_id: int, idx: np.
             hid = model.reasoning_head(x)[:, b.context_len:]
             logits = hid @ table.T                                         # [B, A, V]
             seen = seen_before(b.answer, every)
-            logits = torch.where(seen, torch.where(logits > 0, logits / p, logits * p), logits)
+            logits = penalised(logits, seen, p)
             hit = (logits.argmax(-1) == b.answer) & valid
             right += int(hit.sum())
             total += int(valid.sum())

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from edge.history import penalised_values
 from edge.model.dsdrive import DSDrive
 
 
@@ -105,7 +106,7 @@ def penalised(logits: torch.Tensor, seen: torch.Tensor, p: float) -> torch.Tenso
     """The decoder's repeat penalty where `seen` (bool, logits' shape) is set."""
     if p == 1.0:
         return logits
-    return torch.where(seen, torch.where(logits > 0, logits / p, logits * p), logits)
+    return torch.where(seen, penalised_values(logits, p, torch.where), logits)
 
 
 def seen_before(answer: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
