@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy._core.multiarray import _set_madvise_hugepage
 
 from edge.control import SAFE_STOP
 from runtime.driver import RESET_AFTER_FAULT
@@ -211,6 +212,19 @@ def test_short_soak_through_onnxruntime_holds_memory_and_raises_nothing(soak_bun
     """1,500 ticks of the tiny bundle through OrtStages with reasoning every 5 ticks, on
     a FakeClock (no sleeping; each answer completes in its tick). After 300 warm-up
     ticks the resident set must not grow by more than 1 MB; no tick may raise."""
+    # numpy advises the kernel to back arrays of 4 MB and more (the summary's rings among
+    # them) with 2 MB huge pages, so touching a little more of one can add 2 MB to the
+    # resident set at once: a step at a random tick, no leak. Measured (6000 ticks, before
+    # and after the Loop was split): +2.1 MB between ticks 300 and 1500 in some runs,
+    # +0.1 MB with the advice off. Off here, so the test sees what the loop retains.
+    hugepages = _set_madvise_hugepage(False)
+    try:
+        _soak(soak_bundle)
+    finally:
+        _set_madvise_hugepage(hugepages)
+
+
+def _soak(soak_bundle):
     from runtime.bundle import load_bundle
     from runtime.loop import LoopOptions, build_loop
     from runtime.stages import OrtStages

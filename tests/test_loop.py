@@ -41,16 +41,30 @@ def frames(n: int, start: int = 0, **kw):
     return (frame(i, **kw) for i in range(start, start + n))
 
 
+VIEWS = (("front", "front", 224), ("left", "left", 128), ("right", "right", 128),
+         ("rear", "rear", 128), ("focus", "front", 128))
+
+
 def cheap_preprocess(fr: Frame, rng) -> dict:
+    """A fast stand-in for edge.sensors.Preprocessor with the same contract: outputs in
+    buffers allocated once (valid until the next call), so a soak measures the loop's
+    memory, not fresh per-tick arrays (~1.5 MB a tick) churning the allocator."""
+    buf = cheap_preprocess.buffers
+    if not buf:
+        buf.update({v: np.zeros((1, 3, s, s), np.float32) for v, _, s in VIEWS},
+                   lidar=np.zeros((1, 40000, 4), np.float32),
+                   num_points=np.zeros(1, np.int64), speed=np.zeros((1, 1), np.float32))
     pts = fr.lidar[rng.permutation(len(fr.lidar))][:, :4]
-    lidar = np.zeros((1, 40000, 4), np.float32)
-    lidar[0, :len(pts)] = pts
-    out = {v: np.full((1, 3, s, s), getattr(fr, cam)[0, 0, 0] / 255.0, np.float32)
-           for v, cam, s in (("front", "front", 224), ("left", "left", 128),
-                             ("right", "right", 128), ("rear", "rear", 128), ("focus", "front", 128))}
-    out.update(lidar=lidar, num_points=np.array([len(pts)], np.int64),
-               speed=np.array([[fr.speed]], np.float32))
-    return out
+    buf["lidar"].fill(0.0)
+    buf["lidar"][0, :len(pts)] = pts
+    for v, cam, _ in VIEWS:
+        buf[v].fill(getattr(fr, cam)[0, 0, 0] / 255.0)
+    buf["num_points"][0] = len(pts)
+    buf["speed"][0, 0] = fr.speed
+    return dict(buf)
+
+
+cheap_preprocess.buffers = {}
 
 
 def profile(**loop):
