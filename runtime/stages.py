@@ -158,8 +158,8 @@ class OrtStages:
                 for k, v in rt.provider_options.items()}
         self.provider_options = [opts.get(p, {}) for p in self.providers]
         cores = host_cores or os.cpu_count() or 1
-        self.intra_threads = max(1, min(int(rt.intra_op_threads), cores))
-        self.inter_threads = max(1, min(int(rt.inter_op_threads), cores))
+        self.intra_threads = min(rt.intra_op_threads, cores)       # validated >= 1 by the profile
+        self.inter_threads = min(rt.inter_op_threads, cores)
         self.notes = []
         if self.unavailable:
             self.notes.append(f"providers not available here: {', '.join(self.unavailable)}; "
