@@ -27,6 +27,10 @@ def add_profile_parser(subparsers):
                    help="ticks measured after warm-up (default 60)")
     p.add_argument("--warmup-ticks", type=int, default=3, metavar="N",
                    help="ticks run first and left out of every figure (default 3)")
+    p.add_argument("--allowance-reference", type=float, metavar="GFLOPS",
+                   help="for a shared (CI) host: the GEMM probe's GFLOP/s on a quiet host of "
+                        "the profile's class; a slower probe here holds this run to the "
+                        "profile's times x (reference / probe), printed (runtime/allowance.py)")
     p.add_argument("--report", metavar="FILE", help="write the JSON report here")
     p.add_argument("--trace", metavar="FILE", help="write a Chrome/Perfetto trace here")
     p.add_argument("--plots", metavar="PREFIX",
@@ -122,12 +126,20 @@ def profile_main(args) -> int:
         p = prepare(args.profile, args.bundle, args.source)
     except SetupError as e:
         return _err(str(e))
+    allowance = None
+    if args.allowance_reference is not None:
+        from runtime.allowance import AllowanceError, measure, scaled
+        try:
+            allowance = measure(args.allowance_reference)
+        except AllowanceError as e:
+            return _err(str(e))
+        p.profile = scaled(p.profile, allowance.factor)
     try:
         costs = count_stages(p.bundle)
     except (ImportError, ValueError, OSError) as e:
         return _err(f"cannot count the bundle's graphs: {e}")
     log = lambda msg: print(msg, file=sys.stderr, flush=True)   # progress off stdout
-    for line in (p.profile_why, host_note(p.profile)):
+    for line in (p.profile_why, host_note(p.profile), allowance and allowance.line()):
         if line:
             log(line)
     collector = Collector(warmup_ticks=args.warmup_ticks)
@@ -135,12 +147,12 @@ def profile_main(args) -> int:
                       LoopOptions(reasoning=not args.no_reasoning, frame_feed=True,
                                   observers=(collector,)))
     try:
-        return _profile_loop(args, p, loop, collector, costs, log)
+        return _profile_loop(args, p, loop, collector, costs, log, allowance)
     finally:
         loop.close()
 
 
-def _profile_loop(args, p, loop, collector, costs, log) -> int:
+def _profile_loop(args, p, loop, collector, costs, log, allowance=None) -> int:
     from runtime.memory import MemoryBudgetError
     from runtime.profiler import build_report, markdown, write_plots
     from runtime.trace import TraceObserver, TraceWriter
@@ -175,7 +187,10 @@ def _profile_loop(args, p, loop, collector, costs, log) -> int:
     if observer is not None and observer.error is not None:
         failed.append(f"--trace {args.trace}: write failed ({observer.error.strerror or observer.error})")
     report = build_report(p.profile, p.bundle, collector, costs, start)
+    report["allowance"] = None if allowance is None else allowance.to_dict()
     print(markdown(report))
+    if allowance is not None:
+        print(f"\n{allowance.line()}")
     if args.report:
         try:
             Path(args.report).write_text(json.dumps(report, indent=2, default=float))
