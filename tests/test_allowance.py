@@ -1,6 +1,5 @@
 """The loaded-host allowance: measured from a probe, printed, applied to this run's times
 only, refused past MAX_FACTOR; the profile itself is never changed."""
-import json
 import math
 
 import pytest
