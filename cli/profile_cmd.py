@@ -126,7 +126,7 @@ def profile_main(args) -> int:
         p = prepare(args.profile, args.bundle, args.source)
     except SetupError as e:
         return _err(str(e))
-    allowance = None
+    allowance, base = None, p.profile
     if args.allowance_reference is not None:
         from runtime.allowance import AllowanceError, measure, scaled
         try:
@@ -147,12 +147,13 @@ def profile_main(args) -> int:
                       LoopOptions(reasoning=not args.no_reasoning, frame_feed=True,
                                   observers=(collector,)))
     try:
-        return _profile_loop(args, p, loop, collector, costs, log, allowance)
+        return _profile_loop(args, p, loop, collector, costs, log, (allowance, base))
     finally:
         loop.close()
 
 
-def _profile_loop(args, p, loop, collector, costs, log, allowance=None) -> int:
+def _profile_loop(args, p, loop, collector, costs, log, held=(None, None)) -> int:
+    """held: (the allowance measured before the ticks or None, the profile as written)."""
     from runtime.memory import MemoryBudgetError
     from runtime.profiler import build_report, markdown, write_plots
     from runtime.trace import TraceObserver, TraceWriter
@@ -186,7 +187,8 @@ def _profile_loop(args, p, loop, collector, costs, log, allowance=None) -> int:
                 observer.error = observer.error or e
     if observer is not None and observer.error is not None:
         failed.append(f"--trace {args.trace}: write failed ({observer.error.strerror or observer.error})")
-    report = build_report(p.profile, p.bundle, collector, costs, start)
+    allowance, profile = _after_probe(held, p.profile, failed)
+    report = build_report(profile, p.bundle, collector, costs, start)
     report["allowance"] = None if allowance is None else allowance.to_dict()
     print(markdown(report))
     if allowance is not None:
@@ -205,3 +207,17 @@ def _profile_loop(args, p, loop, collector, costs, log, allowance=None) -> int:
     if failed:
         return _err("; ".join(failed))
     return 0 if report["passed"] else 1
+
+
+def _after_probe(held, profile, failed: list):
+    """With an allowance: probe again after the ticks and hold the figures to the slower
+    of the two probes (the profile as written x that factor). Returns (allowance, profile)."""
+    allowance, written = held
+    if allowance is None:
+        return None, profile
+    from runtime.allowance import AllowanceError, scaled
+    try:
+        allowance = allowance.then()
+    except AllowanceError as e:        # the host got too loaded to time during the run
+        failed.append(str(e))
+    return allowance, scaled(written, allowance.factor)

@@ -7,7 +7,9 @@ GEMM halved alike). A profile states what the device must do, so it is never loo
 instead `measure(reference)` times a GEMM probe on this host now, and the gate holds the
 run to the profile's times x factor, with factor = reference / probe (the probe figure of
 a quiet host of the class over this host's), at least 1 (a fast host gets no credit) and
-at most MAX_FACTOR (past that the host is too loaded to time: AllowanceError).
+at most MAX_FACTOR (past that the host is too loaded to time: AllowanceError). The speed
+can change within minutes, so the gate probes before and after the ticks
+(`Allowance.then`) and holds the figures to the slower of the two.
 `scaled(profile, factor)` is the profile for this run: tick period, planning deadline and
 answer latency times factor; budgets, threads and everything else as written.
 """
@@ -35,14 +37,24 @@ class Allowance:
     probe_gflops: float       # this host, now
     reference_gflops: float   # a quiet host of the class
 
+    probes_gflops: tuple = ()  # every probe of this run, in order (probe_gflops: the slowest)
+
     def line(self) -> str:
-        return (f"loaded-host allowance x{self.factor:.2f}: a {PROBE_N}^3 fp32 GEMM probe runs "
-                f"at {self.probe_gflops:.1f} GFLOP/s here now, {self.reference_gflops:.1f} on a "
-                f"quiet host of this class; this run's tick period, planning deadline and "
-                f"answer latency are the profile's x{self.factor:.2f} (the profile is unchanged)")
+        runs = " then ".join(f"{g:.1f}" for g in self.probes_gflops) or f"{self.probe_gflops:.1f}"
+        return (f"loaded-host allowance x{self.factor:.2f}: a {PROBE_N}^3 fp32 GEMM probe ran at "
+                f"{runs} GFLOP/s here, {self.reference_gflops:.1f} on a quiet host of this "
+                f"class; this run's tick period, planning deadline and answer latency are the "
+                f"profile's x{self.factor:.2f} (the profile is unchanged)")
+
+    def then(self, probe=None) -> "Allowance":
+        """Probe again (after the ticks): the allowance of the slower of all probes."""
+        later = measure(self.reference_gflops, probe)
+        probes = (self.probes_gflops or (self.probe_gflops,)) + (later.probe_gflops,)
+        slow = later if later.factor > self.factor else self
+        return Allowance(slow.factor, slow.probe_gflops, self.reference_gflops, probes)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return {**dataclasses.asdict(self), "probes_gflops": list(self.probes_gflops)}
 
 
 def probe_gflops(seconds: float = PROBE_S, n: int = PROBE_N) -> float:
@@ -70,7 +82,7 @@ def measure(reference_gflops: float, probe=None) -> Allowance:
         raise AllowanceError(f"this host is too loaded to time a profile on: the GEMM probe runs "
                              f"at {got:.1f} GFLOP/s, {factor:.1f}x slower than the "
                              f"{reference_gflops:g} of a quiet host (at most x{MAX_FACTOR:g})")
-    return Allowance(round(factor, 3), got, reference_gflops)
+    return Allowance(round(factor, 3), got, reference_gflops, (got,))
 
 
 def scaled(profile, factor: float):

@@ -47,7 +47,8 @@ def test_profile_prints_and_records_the_allowance(bundle, tmp_path, capsys, monk
     out = capsys.readouterr()
     assert rc == 0, out.out
     assert "loaded-host allowance x2.00" in out.out and "loaded-host allowance x2.00" in out.err
-    assert rep["allowance"] == {"factor": 2.0, "probe_gflops": 40.0, "reference_gflops": 80.0}
+    assert rep["allowance"] == {"factor": 2.0, "probe_gflops": 40.0, "reference_gflops": 80.0,
+                                "probes_gflops": [40.0, 40.0]}
     deadline = next(t for t in rep["targets"] if t["name"] == "planning p99")["limit"]
     assert deadline == 2 * 250.0
 
@@ -57,3 +58,23 @@ def test_profile_refuses_a_host_too_loaded_to_time(bundle, tmp_path, capsys, mon
     rc, rep = _profile(bundle, write_profile(tmp_path), tmp_path, "--allowance-reference", "80")
     err = capsys.readouterr().err
     assert rc == 2 and rep == {} and "too loaded" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_host_that_slows_during_the_run_is_held_to_the_slower_probe(bundle, tmp_path, capsys,
+                                                                        monkeypatch):
+    """The probe before the ticks says x1.25, the one after x2: the targets are the
+    profile's x2 and both probes are in the report and the printed line."""
+    speeds = iter([64.0, 40.0])
+    monkeypatch.setattr("runtime.allowance.probe_gflops", lambda: next(speeds))
+    rc, rep = _profile(bundle, write_profile(tmp_path), tmp_path, "--allowance-reference", "80")
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert rep["allowance"]["factor"] == 2.0 and rep["allowance"]["probes_gflops"] == [64.0, 40.0]
+    assert "64.0 then 40.0 GFLOP/s" in out
+    deadline = next(t for t in rep["targets"] if t["name"] == "planning p99")["limit"]
+    assert deadline == 2 * 250.0
+
+
+def test_then_keeps_the_slower_probe():
+    a = measure(80.0, probe=lambda: 40.0).then(probe=lambda: 64.0)
+    assert (a.factor, a.probe_gflops, a.probes_gflops) == (2.0, 40.0, (40.0, 64.0))
