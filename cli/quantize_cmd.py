@@ -47,6 +47,15 @@ def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"evaluation instructions (default: {Q.eval_episodes})")
     p.add_argument("--calib-frames", type=int, default=Q.calib_frames, metavar="N",
                    help=f"static int8 calibration frames (default: {Q.calib_frames})")
+    p.add_argument("--heads", choices=("trained", "seeded"), default="trained",
+                   help="with no --weights: 'trained' gives the preset's default trained "
+                        "heads (trained once per $DSDRIVE_EDGE_HOME with `dsdrive-edge train`'s "
+                        "recipe for it, then reused; presets without a recipe stay seeded), "
+                        "'seeded' leaves the heads at their seeded init (default: trained)")
+    p.add_argument("--reuse", action="store_true",
+                   help="when --out already holds a bundle of ours built from the same "
+                        "options, weights and code (its manifest's build key), keep it and "
+                        "stop (a `make demo` re-run)")
     p.add_argument("--quiet", action="store_true", help="print the summary only")
     return p
 
@@ -166,20 +175,73 @@ def _options(args):
                            max_waypoint_error=args.max_waypoint_error)
 
 
+def _with_heads(opts, path: Path):
+    """opts with the preset's default weights plus the trained heads at path."""
+    from dataclasses import replace
+    from edge.config import get_preset
+    from edge.model.build import default_weights
+    w = replace(default_weights(get_preset(opts.preset)), lmdrive=str(path))
+    return replace(opts, weights=w)
+
+
+def _trained_heads(args, opts):
+    """(opts, needs_training): with the default trained heads when they apply (no
+    --weights, --heads trained, a preset with a recipe), else opts unchanged."""
+    from training.default import RECIPES, default_heads_path, recipe_key, stored_recipe
+    if args.weights or args.heads != "trained" or opts.preset not in RECIPES:
+        return opts, False
+    path = default_heads_path(opts.preset)
+    ready = stored_recipe(path) == recipe_key(RECIPES[opts.preset])
+    return _with_heads(opts, path), not ready
+
+
+def _up_to_date(opts) -> bool:
+    """The bundle at opts.out is ours, loads and verifies, and was built from the same
+    key (quantize.build_key)."""
+    from quantize.build_key import build_key
+    from runtime.bundle import BundleError, load_bundle
+    try:
+        bundle = load_bundle(Path(opts.out))
+    except (BundleError, OSError):
+        return False
+    return (bundle.manifest.get("build") or {}).get("key") == build_key(opts)["key"]
+
+
+def _train_heads(opts, quiet: bool) -> None:
+    """Train the preset's default heads (TrainError / TrainingDataError on failure)."""
+    from cli.train_cmd import ProgressBar
+    from training.default import default_heads
+    bar = ProgressBar(sys.stdout)
+    log = (lambda m: None) if quiet else bar.log
+    status = (lambda m: None) if quiet else bar.status
+    _, result = default_heads(opts.preset, log, status)
+    if result is not None and not quiet:
+        plan = result.report["heldout"]["planning"]
+        bar.log(f"heads: held-out waypoint ADE {plan['ade_m']:.2f} m (constant velocity "
+                f"{plan['cv_ade_m']:.2f} m); report {result.report_path}")
+
+
 def quantize_main(args) -> int:
     err = sys.stderr
     try:
         opts = _options(args)
+        opts, needs_training = _trained_heads(args, opts)
     except UsageError as e:
         print(f"dsdrive-edge quantize: {e}", file=err)
         return 2
     from edge.weights.checkpoint import CheckpointError
     from quantize.pipeline import QuantizeError, build_bundle
-    progress = Progress(sys.stdout, args.quiet)
+    from training.features import TrainingDataError
+    from training.train import TrainError
+    if args.reuse and not needs_training and _up_to_date(opts):
+        print(f"bundle: {opts.out} is up to date (same options, weights and code); kept")
+        return 0
     t0 = time.perf_counter()
     try:
-        result = build_bundle(opts, progress)
-    except (QuantizeError, CheckpointError) as e:
+        if needs_training:
+            _train_heads(opts, args.quiet)
+        result = build_bundle(opts, Progress(sys.stdout, args.quiet))
+    except (QuantizeError, CheckpointError, TrainError, TrainingDataError) as e:
         print(f"\ndsdrive-edge quantize: {e}", file=err)
         return 1
     from quantize.report import format_reports

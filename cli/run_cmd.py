@@ -134,9 +134,11 @@ class StatusLine:
             reasoning = f"reasoning {rec.reason_tokens}/{self.max_tokens}"
         else:
             reasoning = "reasoning idle"
+        speed = "  -.- m/s" if rec.speed is None else f"{rec.speed:5.1f} m/s"
         return (f"tick {rec.tick:6d}  plan {rec.latency_ms:6.1f} ms"
-                f"{' MISS' if rec.missed else '     '}  {reasoning:<18}  steer {c.steer:+.2f}  "
-                f"throttle {c.throttle:.2f}  brake {c.brake:.0f}  {rec.action}")
+                f"{' MISS' if rec.missed else '     '}  {reasoning:<18}  speed {speed}  "
+                f"steer {c.steer:+.2f}  throttle {c.throttle:.2f}  brake {c.brake:.0f}  "
+                f"{rec.action}")
 
     def _print(self, text: str) -> None:
         self.end()

@@ -21,6 +21,7 @@ DESCRIPTION = ("Fit the waypoint, end and reasoning heads with DSDrive's loss "
 
 def add_train_parser(subparsers) -> argparse.ArgumentParser:
     from cli.args import add_preset
+    from training.bridge import BridgeFitOptions as B
     from training.fit import FitOptions as F
     from training.train import DEFAULT_HOLDOUT, DEFAULT_SOURCES, FIT_SCHEDULE
     from training.train import TrainOptions as T
@@ -47,8 +48,12 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=F.lr,
                    help=f"peak learning rate (default: {F.lr:g})")
     p.add_argument("--minutes", type=float, default=None,
-                   help="fitting time budget: the schedule shrinks to the steps that fit and "
+                   help="time budget of each of the two fits (llm_proj + planning heads, then "
+                        "the reasoning head): the schedule shrinks to the steps that fit and "
                         f"fitting stops when spent (default per preset: {per_preset(1, ' min')})")
+    p.add_argument("--planning-epochs", type=float, default=B.epochs,
+                   help=f"passes over the training episodes when fitting llm_proj and the "
+                        f"planning heads (default: {B.epochs:g})")
     p.add_argument("--answers", type=int, default=T.answers,
                    help=f"held-out key frames whose answers are decoded (default: {T.answers})")
     p.add_argument("--threads", type=int, default=T.threads,
@@ -93,6 +98,7 @@ def _fail(msg: str, code: int) -> int:
 
 def train_main(args) -> int:
     from edge.config import PRESETS
+    from training.bridge import BridgeFitOptions
     from training.features import TrainingDataError, parse_sources
     from training.train import (DEFAULT_HOLDOUT, DEFAULT_SOURCES, TrainError, TrainOptions,
                                 check_output, default_fit, train)
@@ -104,10 +110,12 @@ def train_main(args) -> int:
             return _fail(f"{name} must be >= {lo}, got {v}", 2)
     if args.steps is not None and args.steps < 1:
         return _fail(f"--steps must be >= 1, got {args.steps}", 2)
-    if not args.lr > 0:
-        return _fail(f"--lr must be > 0, got {args.lr}", 2)
-    if args.minutes is not None and not args.minutes > 0:
-        return _fail(f"--minutes must be > 0, got {args.minutes}", 2)
+    if not 0 < args.lr <= 1:
+        return _fail(f"--lr must be in (0, 1], got {args.lr}", 2)
+    if args.minutes is not None and not 0 < args.minutes <= 24 * 60:
+        return _fail(f"--minutes must be in (0, 1440], got {args.minutes}", 2)
+    if not 0 < args.planning_epochs <= 1000:
+        return _fail(f"--planning-epochs must be in (0, 1000], got {args.planning_epochs}", 2)
     sources = args.source or list(DEFAULT_SOURCES)
     holdout = args.holdout or list(DEFAULT_HOLDOUT)
     try:
@@ -118,11 +126,13 @@ def train_main(args) -> int:
     fit = default_fit(args.preset, batch=args.batch, lr=args.lr)
     if args.steps is not None:
         fit = replace(fit, steps=args.steps)
+    bridge = BridgeFitOptions(epochs=args.planning_epochs, time_budget_s=fit.time_budget_s)
     if args.minutes is not None:
         fit = replace(fit, time_budget_s=args.minutes * 60)
+        bridge = replace(bridge, time_budget_s=args.minutes * 60)
     opts = TrainOptions(preset=args.preset, sources=sources, holdout=holdout,
                         out=Path(args.out), frames=args.frames, answers=args.answers,
-                        threads=args.threads, fit=fit)
+                        threads=args.threads, fit=fit, bridge=bridge)
     bar = ProgressBar(sys.stderr)
     try:
         result = train(opts, log=bar.log, status=bar.status)

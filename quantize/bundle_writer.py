@@ -275,13 +275,15 @@ def file_table(root: Path) -> dict[str, dict]:
 def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArtifact],
                  embed_tokens: np.ndarray, tokenizer, golden: dict[str, np.ndarray],
                  golden_tolerance: dict[str, float], weights: dict[str, str],
-                 accuracy: dict, overwrite: bool = True) -> Path:
+                 accuracy: dict, overwrite: bool = True, build: dict | None = None) -> Path:
     """Write the bundle into out_dir (an old bundle of ours there is replaced whole when
     overwrite; anything else there is refused, see check_out_dir). Returns out_dir.
 
     tokenizer: an object with `save(path)` (edge.tokenizer.Tokenizer) or the path of a
     tokenizer.json to copy. golden: {"{stage}.in.{name}" | "{stage}.out.{name}": array}.
     embed_tokens [V, D]: fp32 when every stage is fp32, else stored as fp16.
+    build: what the bundle was built from (quantize.build_key), kept as the manifest's
+    "build" for `quantize --reuse`.
     """
     out_dir = Path(out_dir)
     specs = _check_inputs(out_dir, cfg, stages, embed_tokens, golden_tolerance, overwrite)
@@ -310,6 +312,8 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
             "weights": dict(weights),
             "accuracy": jsonable(accuracy),
         }
+        if build is not None:
+            manifest["build"] = jsonable(build)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
         swap_in(tmp, out_dir)
     except BaseException:

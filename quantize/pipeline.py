@@ -24,6 +24,7 @@ import numpy as np
 
 from edge.config import DEFAULT_PRESET, ModelConfig, get_preset
 from edge.contract import STAGES, Precision, StageSpec, stage_specs
+from quantize.build_key import build_key
 from quantize.precision import DEFAULT_SPEC, PrecisionError, parse_precision, resolve_precision
 from quantize.workdir import Workdir, WorkdirError, check_workdir
 
@@ -262,8 +263,9 @@ def check_accuracy(report: dict, max_waypoint_error: float | None) -> None:
 
 def write(out: Path, ref: Reference, data: Data, paths: dict[str, Path],
           precisions: dict[str, str], settings: dict[str, dict],
-          torch_outs: dict[str, dict], report: dict) -> None:
-    """The bundle at out: graphs, token table, tokenizer, golden set, manifest."""
+          torch_outs: dict[str, dict], report: dict, build: dict | None = None) -> None:
+    """The bundle at out: graphs, token table, tokenizer, golden set, manifest (with
+    `build`, what it was built from: quantize.build_key)."""
     from quantize.bundle_writer import BundleWriteError, StageArtifact, write_bundle
     golden, tol = golden_set(paths, stage_specs(ref.cfg), data.feeds, torch_outs, precisions)
     arts = {n: StageArtifact(paths[n], precisions[n], settings[n]) for n in STAGES}
@@ -271,7 +273,7 @@ def write(out: Path, ref: Reference, data: Data, paths: dict[str, Path],
         write_bundle(Path(out), cfg=ref.cfg, stages=arts,
                      embed_tokens=token_tables(ref.model, precisions)[1],
                      tokenizer=ref.tokenizer, golden=golden, golden_tolerance=tol,
-                     weights=ref.provenance, accuracy=report)
+                     weights=ref.provenance, accuracy=report, build=build)
     except (BundleWriteError, OSError) as e:
         raise QuantizeError(f"writing the bundle to {out}: {e}") from None
 
@@ -355,7 +357,7 @@ def _run_stages(opts: QuantizeOptions, cfg: ModelConfig, prec: dict[str, Precisi
     check_accuracy(report, opts.max_waypoint_error)
     with run.step("write", f"writing the bundle to {opts.out}"):
         write(opts.out, ref, data, final, prec, settings,
-              {n: fused[n].torch_out for n in STAGES}, report)
+              {n: fused[n].torch_out for n in STAGES}, report, build_key(opts))
     with run.step("verify", "verifying the written bundle (runtime.bundle.load_bundle)"):
         bundle = verify(opts.out)
     sizes = {n: stage_bytes(final[n]) for n in STAGES}

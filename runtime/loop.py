@@ -240,6 +240,7 @@ class Loop:
         if plan.note:
             rec.add_warning(plan.note)
         rec.waypoints, rec.p_end, rec.frame_index = plan.waypoints, plan.p_end, plan.frame_index
+        rec.speed = float(frame.speed)
         rec.reset, rec.attended, rec.spans = plan.reset, plan.attended, plan.spans
         for name, a, b in plan.spans:
             rec.stage_ms[name] = rec.stage_ms.get(name, 0.0) + (b - a) * 1e3

@@ -62,6 +62,7 @@ class TickRecord:
     rss_mb: float = 0.0
     over_budget: bool = False
     skipped_slots: int = 0            # tick slots that passed unused after this tick
+    speed: float | None = None        # m/s, the planned frame's ego speed (None: no plan)
 
     def add_warning(self, note: str) -> None:
         """Append one line to the tick's warning ('; ' between several)."""

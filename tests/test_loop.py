@@ -253,7 +253,8 @@ def test_every_tick_plans_controls_and_reasons():
 
 
 # The --log line of a record with every field set, as the hand-written to_dict wrote it
-# before it was generated from the fields (`run --log` readers rely on it byte for byte).
+# before it was generated from the fields (`run --log` readers rely on it byte for byte),
+# plus `speed`, added at the end (issue 13: the demo shows the ego speed by the controls).
 LOG_LINE = (
     '{"tick": 7, "t_sched": 12.5, "t_start": 12.5031, "late_ms": 3.1, "planning_ms": 41.25, '
     '"latency_ms": 44.35, "deadline_ms": 50.0, "deadline_kept": false, "action": "hold", '
@@ -267,7 +268,7 @@ LOG_LINE = (
     '"compute_ms": 0.0}, {"kind": "answer", "tick": 7, "detail": "first tick", "text": '
     '"Slow down.", "tokens": 4, "waypoints": [[0.0, 1.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0], '
     '[0.0, 1.0]], "ticks": 3, "compute_ms": 12.25}], "rss_mb": 123.46, "over_budget": true, '
-    '"skipped_slots": 2}')
+    '"skipped_slots": 2, "speed": 7.25}')
 
 
 def test_a_log_line_is_byte_identical_to_the_hand_written_one():
@@ -288,7 +289,7 @@ def test_a_log_line_is_byte_identical_to_the_hand_written_one():
         events=[ReasonEvent(ReasonEventKind.START, 7, "first tick"),
                 ReasonEvent(ReasonEventKind.ANSWER, 7, "first tick", text="Slow down.", tokens=4,
                             waypoints=[[0.0, 1.0]] * 5, ticks=3, compute_ms=12.25)],
-        rss_mb=123.456789, over_budget=True, skipped_slots=2)
+        rss_mb=123.456789, over_budget=True, skipped_slots=2, speed=7.25)
     assert json.dumps(rec.to_dict(), default=float) == LOG_LINE     # as cli.run_cmd.JsonLog
     fresh = TickRecord(tick=0, t_sched=0.0, t_start=0.0)
     row = fresh.to_dict()

@@ -50,8 +50,8 @@ def test_train_checkpoint_loads_through_quantize_weights(trained):
     from edge.weights.safe import read_safetensors
     out, _ = trained
     state = read_safetensors(out)
-    assert {k.split(".")[0] for k in state} == {"waypoints_predictor", "end_predictor",
-                                                "reasoning_head"}
+    assert {k.split(".")[0] for k in state} == {"llm_proj", "waypoints_predictor",
+                                                "end_predictor", "reasoning_head"}
     model, prov = build_model(TINY, WeightSources.parse([f"lmdrive={out}"]))
     torch.testing.assert_close(model.waypoints_predictor[2].weight,
                                state["waypoints_predictor.2.weight"])
@@ -77,6 +77,9 @@ def test_train_rerun_overwrites_only_its_own_files(trained, tmp_path, capsys):
     (["--source", "carla:1"], "bad source"),
     (["--frames", "2"], "--frames must be >= 8"),
     (["--source", "synthetic:1000"], "also a training drive"),
+    (["--lr", "inf"], "--lr must be in (0, 1]"),
+    (["--minutes", "nan"], "--minutes must be in"),
+    (["--planning-epochs", "0"], "--planning-epochs must be in"),
 ])
 def test_train_usage_errors_are_one_line(tmp_path, capsys, argv, message):
     rc = main(["train", "--preset", "tiny", "--out", str(tmp_path / "h.safetensors"), *argv])

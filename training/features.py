@@ -1,14 +1,16 @@
 """Training samples: the frozen parts' outputs, computed once per drive and cached.
 
-A sample is one frame the planning heads are trained on: the backbone's final-norm hidden
-rows of the newest `context_frames` kept frames (the reasoning head's context, its last
-row the hidden state the planning heads read), with the frame's targets. Samples are
-taken on the history stride (history index 0, 4, 8, ...): those frames are the stable
-prefix of the backbone's sequence, so every encoded frame is both a sample and context,
-and one drive costs one encoder pass per 4 frames plus a 4-token cached backbone step.
-History rules as the agent's (edge/history.py): a new history when the instruction
-changes, when the frame before was an `end` frame (a trained end head resets there) and
-past `max_frames`; notices follow the frame where they arrived.
+A sample is one frame the heads are trained on: the Q-Former's output for it [4, 768]
+(the frozen vision encoder, ln_vision and Q-Former; `llm_proj` is trained, so the cache
+stops before it), its place in its history (episode, instruction, notices), and the
+frame's targets. Samples are taken on the history stride (history index 0, 4, 8, ...):
+those frames are the stable prefix of the backbone's sequence, so one causal backbone
+pass over an episode [instruction][frame 0][frame 4]... gives every sample's hidden
+rows exactly as the runtime computes them on that tick (training/bridge.py). One drive
+costs one encoder pass per 4 frames. History rules as the agent's (edge/history.py): a
+new history when the instruction changes, when the frame before was an `end` frame (a
+trained end head resets there) and past `max_frames`; notices follow the frame where
+they arrived.
 """
 from __future__ import annotations
 
@@ -24,14 +26,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from edge.config import TOKENS_PER_FRAME, ModelConfig
+from edge.config import ModelConfig
 from edge.drive import waypoints_from_poses
 from edge.history import History
 from edge.model.dsdrive import SENSOR_INPUTS, DSDrive, pad_instruction
 from edge.sensors import Frame, preprocess
 from edge.teacher import teacher_text
 
-FEATURES_VERSION = 1
+FEATURES_VERSION = 2
 
 
 class TrainingDataError(ValueError):
@@ -106,35 +108,61 @@ def read_drive(spec: DriveSpec, tick_hz: float = 10.0) -> tuple[list[Frame], np.
 
 @dataclass
 class DriveSamples:
-    """The samples of one drive, stacked (C = context rows, padded with zeros)."""
-    context: np.ndarray        # [N, C, D] float32 hidden rows, oldest first
-    context_len: np.ndarray    # [N] int: real rows (4, 8, ... C)
+    """The samples of one drive, stacked. `context` / `context_len` are the backbone's
+    hidden rows of the newest kept frames (C rows, zero-padded), filled by
+    training.bridge.fill_context for the current llm_proj; not cached."""
+    bridge: np.ndarray         # [N, 4, H] float32 Q-Former output (before llm_proj)
+    episode: np.ndarray        # [N] int: history number within the drive
+    instructions: list[list[int]]   # per episode: instruction token ids
+    notices: list[list[int]]   # [N] notice ids spliced after the sample's frame ([] none)
     waypoints: np.ndarray      # [N, 5, 2] ground truth, m
     end: np.ndarray            # [N] bool
     speed: np.ndarray          # [N] m/s
     frame: np.ndarray          # [N] frame number in the drive
     answers: list[str]         # [N] teacher texts
+    context: np.ndarray | None = None       # [N, C, D]
+    context_len: np.ndarray | None = None   # [N] int: real rows (4, 8, ... C)
 
     def save(self, path: Path) -> None:
         tmp = path.with_name(path.name + ".part.npz")
-        np.savez(tmp, context=self.context, context_len=self.context_len,
-                 waypoints=self.waypoints, end=self.end, speed=self.speed, frame=self.frame,
-                 answers=np.array(json.dumps(self.answers)))
+        lists = {"instructions": self.instructions, "notices": self.notices,
+                 "answers": self.answers}
+        np.savez(tmp, bridge=self.bridge, episode=self.episode, waypoints=self.waypoints,
+                 end=self.end, speed=self.speed, frame=self.frame,
+                 lists=np.array(json.dumps(lists)))
         os.replace(tmp, path)
 
     @staticmethod
     def load(path: Path) -> "DriveSamples":
         z = np.load(path, allow_pickle=False)
-        return DriveSamples(z["context"], z["context_len"], z["waypoints"], z["end"],
-                            z["speed"], z["frame"], json.loads(str(z["answers"])))
+        lists = json.loads(str(z["lists"]))
+        return DriveSamples(z["bridge"], z["episode"], lists["instructions"], lists["notices"],
+                            z["waypoints"], z["end"], z["speed"], z["frame"], lists["answers"])
+
+
+class BridgeInput(torch.nn.Module):
+    """Sensors + instruction -> the Q-Former's output [1, 4, H]: the encoder stage without
+    llm_proj (the frozen part of it; training fits llm_proj)."""
+
+    def __init__(self, model: DSDrive):
+        super().__init__()
+        self.model = model
+
+    def forward(self, front, left, right, rear, focus, lidar, num_points, speed,
+                instruction_ids, instruction_mask):
+        m = self.model
+        visual = m.ln_vision(m.visual_encoder(front, left, right, rear, focus, lidar,
+                                              num_points, speed))            # [1, 106, 256]
+        return m.Qformer(m.query_tokens.expand(1, -1, -1), visual, instruction_ids,
+                         instruction_mask)                                    # [1, 4, H]
 
 
 class FrameEncoder:
-    """Frame + instruction -> frame tokens [4, D]: the frozen encoder stage, in PyTorch or
-    (much faster on CPU for the full-size vision encoder) its exported fp32 ONNX graph."""
+    """Frame + instruction -> the Q-Former's output [4, H], in PyTorch or (much faster on
+    CPU for the full-size vision encoder) its exported fp32 ONNX graph."""
 
     def __init__(self, model: DSDrive, onnx_path: Path | None = None, threads: int = 2):
-        self.model, self.session = model, None
+        self.module, self.session = BridgeInput(model).eval(), None
         if onnx_path is not None:
             from runtime.stages import cpu_session
             self.session = cpu_session(onnx_path, threads)     # fixed shapes: one frame
@@ -146,19 +174,22 @@ class FrameEncoder:
             out = self.session.run(None, {**sensors, "instruction_ids": ids,
                                           "instruction_mask": mask})[0]
             return torch.from_numpy(out[0])
-        t = {k: torch.from_numpy(v) for k, v in sensors.items()}
-        return self.model.encode_frame(t, torch.from_numpy(ids), torch.from_numpy(mask))[0]
+        t = [torch.from_numpy(sensors[k]) for k in SENSOR_INPUTS]
+        return self.module(*t, torch.from_numpy(ids), torch.from_numpy(mask))[0]
 
 
 def export_encoder(model: DSDrive, path: Path, example: dict[str, np.ndarray]) -> Path:
-    """The encoder stage at fp32 ONNX (quantize's exporter, with its attention fusion) as
+    """BridgeInput at fp32 ONNX (quantize's exporter for the encoder stage, with its
+    attention fusion; the stage's inputs, one output `bridge` [1, 4, H]) as
     `path` (a folder: encoder.onnx + its external data), written whole or not at all."""
+    from dataclasses import replace
+    from edge.contract import TensorSpec, stage_specs
     from quantize.export import export_stage
-    from edge.contract import stage_specs
-    from quantize.stages import EncoderStage
+    spec = stage_specs(model.cfg)["encoder"]
+    out = TensorSpec("bridge", "float32", (1, 4, model.cfg.qformer.hidden))
     tmp = path.with_name(path.name + ".part")
     shutil.rmtree(tmp, ignore_errors=True)
-    export_stage(EncoderStage(model).eval(), stage_specs(model.cfg)["encoder"], example,
+    export_stage(BridgeInput(model).eval(), replace(spec, outputs=(out,)), example,
                  tmp / "encoder.onnx")
     os.replace(tmp, path)
     return path
@@ -169,15 +200,11 @@ def drive_samples(model: DSDrive, tokenizer, encode: FrameEncoder, frames: list[
                   waypoints: np.ndarray, seed: int = 0,
                   progress: Callable[[int, int], None] = lambda i, n: None) -> DriveSamples:
     """Run the frozen parts over one drive: one sample per strided frame."""
-    cfg: ModelConfig = model.cfg
-    h, bb, r = cfg.history, model.llm_model, cfg.reasoning
+    h = model.cfg.history
     hist = History(h)
     rng = np.random.default_rng(seed)
-    k_cache, v_cache = bb.empty_cache(1, cfg.max_seq_len)
-    past, rows, instr = 0, [], None
-    out = {k: [] for k in ("context", "context_len", "waypoints", "end", "speed", "frame")}
-    answers = []
-    C = r.context_frames * TOKENS_PER_FRAME
+    out = {k: [] for k in ("bridge", "episode", "waypoints", "end", "speed", "frame")}
+    instructions, notices, answers = [], [], []
     for i, frame in enumerate(frames):
         progress(i, len(frames))
         notice = tokenizer.encode(frame.notice) if frame.notice else None
@@ -185,38 +212,21 @@ def drive_samples(model: DSDrive, tokenizer, encode: FrameEncoder, frames: list[
         if index == 0:
             instr = tokenizer.encode(frame.instruction)[:h.max_instruction_tokens]
             ids, mask = pad_instruction(instr, h.max_instruction_tokens)
-            x = bb.embed_tokens(torch.tensor(instr))[None]
-            _, k, v = bb.forward_cached(x, torch.tensor([0]), k_cache, v_cache)
-            k_cache[:, :, :, :len(instr)], v_cache[:, :, :, :len(instr)] = k, v
-            past, rows = len(instr), []
+            instructions.append(list(instr))
         hist.finish_frame(1.0 if frame.truth is not None and frame.truth.end else 0.0)
         if index % h.stride:
             continue                    # off the stride: never in the sequence past its tick
-        sensors = preprocess(frame, rng)
-        tokens = encode(sensors, ids, mask)                                  # [4, D]
-        x = [tokens]
-        if hist.notice_of(index):
-            x.append(bb.embed_tokens(torch.tensor(hist.notice_of(index))))
-        x = torch.cat(x)[None]
-        if past + x.shape[1] > cfg.max_seq_len:
-            continue                    # (cannot happen within max_frames; kept as a guard)
-        hidden, k, v = bb.forward_cached(x, torch.tensor([past]), k_cache, v_cache)
-        T = x.shape[1]
-        k_cache[:, :, :, past:past + T], v_cache[:, :, :, past:past + T] = k, v
-        past += T
-        rows.append(hidden[0, :TOKENS_PER_FRAME])
-        ctx = torch.cat(rows[-r.context_frames:]).numpy()                    # [c, D]
-        padded = np.zeros((C, ctx.shape[1]), np.float32)
-        padded[:len(ctx)] = ctx
-        out["context"].append(padded)
-        out["context_len"].append(len(ctx))
+        out["bridge"].append(encode(preprocess(frame, rng), ids, mask).numpy())
+        out["episode"].append(len(instructions) - 1)
+        notices.append(list(hist.notice_of(index) or []))
         out["waypoints"].append(waypoints[i])
         out["end"].append(bool(frame.truth.end))
         out["speed"].append(float(frame.speed))
         out["frame"].append(i)
         answers.append(teacher_text(frame.truth, frame.speed, waypoints[i], variant=i // 4))
     progress(len(frames), len(frames))
-    return DriveSamples(np.stack(out["context"]), np.array(out["context_len"]),
+    return DriveSamples(np.stack(out["bridge"]).astype(np.float32), np.array(out["episode"]),
+                        instructions, notices,
                         np.stack(out["waypoints"]).astype(np.float32), np.array(out["end"]),
                         np.array(out["speed"], np.float32), np.array(out["frame"]), answers)
 

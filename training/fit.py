@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -169,23 +169,28 @@ def hard_negatives(table: torch.Tensor, vocab: torch.Tensor, k: int) -> torch.Te
     return torch.unique(scores.topk(k, dim=1).indices.reshape(-1))
 
 
-def trainable_parameters(model: DSDrive) -> list[torch.nn.Parameter]:
-    """The heads; everything else stays frozen."""
+def trainable_parameters(model: DSDrive, planning: bool = True) -> list[torch.nn.Parameter]:
+    """The heads (the reasoning head alone when not planning); everything else frozen."""
     for p in model.parameters():
         p.requires_grad_(False)
-    params = [*model.waypoints_predictor.parameters(), *model.end_predictor.parameters(),
-              *model.reasoning_head.parameters()]
+    params = [*model.reasoning_head.parameters()]
+    if planning:
+        params += [*model.waypoints_predictor.parameters(), *model.end_predictor.parameters()]
     for p in params:
         p.requires_grad_(True)
     return params
 
 
 def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: FitOptions,
-        progress: Callable[[int, int, dict], None] = lambda s, n, l: None) -> list[dict]:
-    """Train the heads in place; returns the per-step losses (floats)."""
+        progress: Callable[[int, int, dict], None] = lambda s, n, l: None,
+        planning: bool = True) -> list[dict]:
+    """Train the heads in place; returns the per-step losses (floats). planning=False fits
+    the reasoning head alone (training.bridge fitted the planning heads)."""
     rng = np.random.default_rng(opts.seed)
     gen = torch.Generator().manual_seed(opts.seed)
-    params = trainable_parameters(model)
+    params = trainable_parameters(model, planning)
+    if not planning:
+        opts = replace(opts, lambda_wp=0.0, lambda_end=0.0)
     optim = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
     total = [opts.steps]          # shrinks when a time budget cannot fit opts.steps
 
@@ -225,7 +230,7 @@ def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: Fi
         if opts.time_budget_s is not None and spent > opts.time_budget_s:
             break
     model.eval()
-    for head in (model.waypoints_predictor, model.end_predictor):
+    for head in (model.waypoints_predictor, model.end_predictor) if planning else ():
         fold_input_norm(head, *norm)
     for p in model.parameters():
         p.requires_grad_(False)

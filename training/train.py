@@ -16,12 +16,13 @@ import numpy as np
 import torch
 
 from edge.config import DEFAULT_PRESET, get_preset
+from training.bridge import BridgeFitOptions, fill_context, fit_bridge
 from training.features import cache_dir, load_samples, parse_sources
 from training.fit import Dataset, FitOptions, fit
 
 CHECKPOINT_FORMAT = "dsdrive-edge-heads"
-TRAINED_PARTS = ("waypoints_predictor", "end_predictor", "reasoning_head")
-FROZEN_PARTS = ("query_tokens", "ln_vision", "Qformer", "llm_proj")
+TRAINED_PARTS = ("llm_proj", "waypoints_predictor", "end_predictor", "reasoning_head")
+FROZEN_PARTS = ("query_tokens", "ln_vision", "Qformer")
 
 
 class TrainError(ValueError):
@@ -54,7 +55,8 @@ class TrainOptions:
     out: Path = Path("heads.safetensors")
     frames: int = 400                 # per synthetic seed (10 Hz)
     answers: int = 20                 # held-out key frames decoded greedily
-    fit: FitOptions | None = None     # None: default_fit(preset)
+    fit: FitOptions | None = None     # the reasoning head; None: default_fit(preset)
+    bridge: BridgeFitOptions = field(default_factory=BridgeFitOptions)   # llm_proj + planning
     threads: int = 1                  # torch threads
 
 
@@ -138,18 +140,23 @@ def _check(opts: TrainOptions):
     return cfg, train_drives, held_drives
 
 
-def _datasets(model, tokenizer, cfg, drives, log, status) -> tuple[Dataset, Dataset]:
-    """(training, held-out) Datasets from the frozen parts' cached features."""
+def _samples(model, tokenizer, cfg, drives, log, status):
+    """(training, held-out) DriveSamples lists from the frozen parts' cached features."""
     from edge.model.build import default_weights
     from edge.paths import home
     weights_tag = (default_weights(cfg).backbone or "seeded").replace("/", "_")
     cache = cache_dir(home(), cfg, weights_tag)
     use_onnx = cfg.name != "tiny"
-    train_s, held_s = (load_samples(model, tokenizer, d, cache, use_onnx, log, status)
-                       for d in drives)
+    return tuple(load_samples(model, tokenizer, d, cache, use_onnx, log, status)
+                 for d in drives)
+
+
+def _datasets(model, tokenizer, cfg, samples) -> tuple[Dataset, Dataset]:
+    """(training, held-out) Datasets with the backbone rows of the current llm_proj."""
     max_answer, eos = cfg.reasoning.max_new_tokens, tokenizer.eos_id
-    return (Dataset(train_s, tokenizer, max_answer, eos),
-            Dataset(held_s, tokenizer, max_answer, eos))
+    for s in samples:
+        fill_context(model, s)
+    return tuple(Dataset(s, tokenizer, max_answer, eos) for s in samples)
 
 
 def _heldout_metrics(model, held: Dataset, tokenizer, answers: int) -> dict:
@@ -166,6 +173,39 @@ def _heldout_metrics(model, held: Dataset, tokenizer, answers: int) -> dict:
             "teacher_forced_frames": int(len(tf_idx)), "answers": decoded}
 
 
+def _fit_all(model, tokenizer, cfg, opts: TrainOptions, fit_opts: FitOptions, samples,
+             log, status):
+    """llm_proj + planning heads on whole episodes, then the reasoning head on the new
+    backbone rows -> (planning losses, reasoning losses, train / held Datasets, seconds)."""
+    t0 = time.perf_counter()
+    plan_losses = fit_bridge(model, samples[0], opts.bridge, progress=lambda s, n, l: status(
+        f"planning step {s}/{n}  loss {l['total']:.3f} (wp {l['waypoints']:.3f} m, "
+        f"end {l['end']:.3f})"))
+    t_bridge = time.perf_counter() - t0
+    log(f"fit llm_proj + planning heads: {len(plan_losses)} episode steps in {t_bridge:.0f} s, "
+        f"waypoint L1 {plan_losses[0]['waypoints']:.3f} -> "
+        f"{_last10(plan_losses)['waypoints']:.3f} m")
+    data, held = _datasets(model, tokenizer, cfg, samples)
+    t0 = time.perf_counter()
+    losses = fit(model, data, tokenizer.bos_id, tokenizer.eos_id, fit_opts,
+                 progress=lambda s, n, l: status(
+                     f"reasoning step {s}/{n}  answer loss {l['answer']:.3f}"), planning=False)
+    t_fit = time.perf_counter() - t0
+    log(f"fit reasoning head: {len(losses)} steps in {t_fit:.0f} s, answer loss "
+        f"{losses[0]['answer']:.3f} -> {_last10(losses)['answer']:.3f}")
+    return plan_losses, losses, data, held, (t_bridge, t_fit)
+
+
+def _last10(losses: list[dict]) -> dict:
+    return {k: float(np.mean([l[k] for l in losses[-10:]])) for k in losses[0]}
+
+
+def _combined(plan: dict, reason: dict, fit_opts: FitOptions) -> dict:
+    """The paper's loss from the two fits: planning (L1 + CE end) + lambda2 CE(answer)."""
+    return {"total": plan["total"] + fit_opts.lambda_answer * reason["answer"],
+            "waypoints": plan["waypoints"], "answer": reason["answer"], "end": plan["end"]}
+
+
 def _write_json(path: Path, obj: dict) -> None:
     tmp = path.with_name(path.name + ".part")
     tmp.write_text(json.dumps(obj, indent=2) + "\n")
@@ -173,8 +213,10 @@ def _write_json(path: Path, obj: dict) -> None:
 
 
 def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
-          status: Callable[[str], None] = lambda m: None) -> TrainResult:
-    """Fit the planning and reasoning heads of `opts.preset`; see the module docstring."""
+          status: Callable[[str], None] = lambda m: None, recipe: str | None = None
+          ) -> TrainResult:
+    """Fit the planning and reasoning heads of `opts.preset`; see the module docstring.
+    recipe: a key stored in the checkpoint's metadata (training.default reuses on it)."""
     from edge.model.build import build_model
     from quantize.pipeline import load_tokenizer
     t_all = time.perf_counter()
@@ -184,19 +226,16 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
     model, prov = build_model(cfg)
     tokenizer = load_tokenizer(None, cfg)
     t0 = time.perf_counter()
-    data, held = _datasets(model, tokenizer, cfg, (train_drives, held_drives), log, status)
+    train_s, held_s = _samples(model, tokenizer, cfg, (train_drives, held_drives), log, status)
     t_features = time.perf_counter() - t0
-    log(f"samples: {len(data)} training, {len(held)} held-out; features {t_features:.0f} s")
+    log(f"samples: {sum(len(d.frame) for d in train_s)} training, "
+        f"{sum(len(d.frame) for d in held_s)} held-out; features {t_features:.0f} s")
 
-    t0 = time.perf_counter()
-    losses = fit(model, data, tokenizer.bos_id, tokenizer.eos_id, fit_opts,
-                 progress=lambda s, n, l: status(
-                     f"step {s}/{n}  loss {l['total']:.3f} (wp {l['waypoints']:.3f} m, "
-                     f"answer {l['answer']:.3f}, end {l['end']:.3f})"))
-    t_fit = time.perf_counter() - t0
-    last10 = {k: float(np.mean([l[k] for l in losses[-10:]])) for k in losses[0]}
-    log(f"fit: {len(losses)} steps in {t_fit:.0f} s, loss {losses[0]['total']:.3f} -> "
-        f"{last10['total']:.3f}")
+    plan_losses, losses, data, held, t_fits = _fit_all(model, tokenizer, cfg, opts, fit_opts,
+                                                       (train_s, held_s), log, status)
+    t_bridge, t_fit = t_fits
+    last10 = _last10(losses)
+    plan_last10 = _last10(plan_losses)
 
     t0 = time.perf_counter()
     heldout = _heldout_metrics(model, held, tokenizer, opts.answers)
@@ -205,15 +244,20 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
             "seeded": ",".join(FROZEN_PARTS) + ",visual_encoder",
             "data": " ".join(opts.sources) + f" ({opts.frames} frames each)",
             "backbone": prov["backbone"], "steps": len(losses)}
+    if recipe is not None:
+        meta["recipe"] = recipe
     save_checkpoint(model, Path(opts.out), meta)
     report = {
         "format": CHECKPOINT_FORMAT + "-report", "checkpoint": str(opts.out),
         "preset": cfg.name, "sources": opts.sources, "holdout": opts.holdout,
         "frames_per_drive": opts.frames, "samples": {"train": len(data), "holdout": len(held)},
-        "fit": asdict(fit_opts), "steps": len(losses),
-        "loss": {"first": losses[0], "last10_mean": last10},
+        "fit": asdict(fit_opts), "bridge_fit": asdict(opts.bridge), "steps": len(losses),
+        "planning_steps": len(plan_losses),
+        "loss": {"first": _combined(plan_losses[0], losses[0], fit_opts),
+                 "last10_mean": _combined(plan_last10, last10, fit_opts)},
         "heldout": heldout, "weights": meta,
-        "seconds": {"features": t_features, "fit": t_fit, "eval": t_eval,
+        "seconds": {"features": t_features, "fit_planning": t_bridge, "fit": t_fit,
+                    "eval": t_eval,
                     "total": time.perf_counter() - t_all},
     }
     rep = report_path_for(Path(opts.out))

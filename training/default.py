@@ -1,0 +1,74 @@
+"""The default bundle's trained heads: one recipe per preset, trained once per home.
+
+`dsdrive-edge quantize` with no `--weights lmdrive=` asks `default_heads(preset)` for the
+heads of the default bundle. The checkpoint lives at
+$DSDRIVE_EDGE_HOME/training/heads-<preset>-default.safetensors; it is reused while its
+metadata names this recipe (the hash of the recipe's options and the feature cache's
+version), and trained anew otherwise (features are cached too, so a retrain after a
+recipe change reuses every drive it already encoded). Presets without a recipe (tiny,
+llama-1b) keep seeded heads.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import asdict, replace
+from pathlib import Path
+
+from training.bridge import BridgeFitOptions
+from training.features import FEATURES_VERSION
+from training.fit import FitOptions
+from training.train import CHECKPOINT_FORMAT, TrainOptions, TrainResult, is_ours, train
+
+# smol: 8 drives of 20 s (about 500 samples, ~0.8 s of encoder each on a 2-core host), then
+# two time-boxed fits. Seeds 0 (what `run --source synthetic` drives) and 1 (quantize's
+# evaluation frames) are never trained on; the report's held-out seeds are 1000-1001.
+RECIPES: dict[str, TrainOptions] = {
+    "smol": TrainOptions(preset="smol", sources=["synthetic:2-9"],
+                         holdout=["synthetic:1000-1001"], frames=200, answers=8, threads=2,
+                         fit=FitOptions(steps=300, batch=16, time_budget_s=180.0),
+                         bridge=BridgeFitOptions(time_budget_s=180.0)),
+}
+
+
+def recipe_key(opts: TrainOptions) -> str:
+    """A short hash of what makes the heads: the options (less the output path), the
+    feature cache's version and the checkpoint format."""
+    d = asdict(replace(opts, out=Path("-")))
+    d.pop("out")
+    text = json.dumps({"train": d, "features": FEATURES_VERSION, "format": CHECKPOINT_FORMAT},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def default_heads_path(preset: str) -> Path:
+    from edge.paths import home
+    return home() / "training" / f"heads-{preset}-default.safetensors"
+
+
+def stored_recipe(path: Path) -> str | None:
+    """The recipe key in a checkpoint of ours, None for anything else."""
+    if not is_ours(path):
+        return None
+    from safetensors import safe_open
+    with safe_open(str(path), "pt") as f:
+        return (f.metadata() or {}).get("recipe")
+
+
+def default_heads(preset: str, log: Callable[[str], None] = lambda m: None,
+                  status: Callable[[str], None] = lambda m: None
+                  ) -> tuple[Path, TrainResult | None] | None:
+    """(checkpoint, the training result or None when reused) for `preset`'s recipe, or
+    None when the preset has none. Raises TrainError / TrainingDataError (one line)."""
+    opts = RECIPES.get(preset)
+    if opts is None:
+        return None
+    path = default_heads_path(preset)
+    key = recipe_key(opts)
+    if stored_recipe(path) == key:
+        log(f"heads: reusing {path} (recipe {key})")
+        return path, None
+    log(f"heads: training the {preset} default heads once for this home, "
+        f"into {path} (recipe {key})")
+    return path, train(replace(opts, out=path), log, status, recipe=key)
