@@ -10,8 +10,6 @@ backbone stays frozen) through every later position of the episode.
 """
 from __future__ import annotations
 
-import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -28,7 +26,7 @@ from training.features import DriveSamples
 class BridgeFitOptions:
     epochs: float = 12.0            # passes over the episodes
     lr: float = 3e-3               # 1e-3 was slower to fit in a 4-minute budget
-    weight_decay: float = 0.05     # 0.5 gave the same held-out error
+    weight_decay: float = 0.05     # 0.5: held-out ADE 1.84 m against 1.66 (one run each)
     warmup: int = 10                # steps
     lambda_wp: float = 1.0          # L1, m
     lambda_end: float = 0.2         # CE; LMDrive's weight
@@ -104,7 +102,7 @@ def fit_bridge(model: DSDrive, drives: list[DriveSamples], opts: BridgeFitOption
     """Fit llm_proj, the waypoint and the end head on whole episodes (L1 + CE(end));
     returns per-step losses. The heads' input is standardised while fitting, then folded
     into their first layer (training.fit.fold_input_norm)."""
-    from training.fit import fold_input_norm
+    from training.fit import Schedule, fold_input_norm
     eps = episodes(drives)
     rng = np.random.default_rng(opts.seed)
     for p in model.parameters():
@@ -115,13 +113,11 @@ def fit_bridge(model: DSDrive, drives: list[DriveSamples], opts: BridgeFitOption
         p.requires_grad_(True)
     mean, std = _norm(model, drives, eps)
     optim = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
-    total = [max(1, int(opts.epochs * len(eps)))]
-    sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: min(1.0, (s + 1) / opts.warmup)
-                                              * (0.1 + 0.45 * (1 + math.cos(
-                                                  math.pi * min(s, total[0]) / total[0]))))
-    history, t0, step = [], time.perf_counter(), 0
+    sched = Schedule(optim, max(1, int(opts.epochs * len(eps))), opts.warmup,
+                     opts.time_budget_s, probe=5)
+    history, stop = [], False
     model.train()
-    while step < total[0]:
+    while not stop:
         ep = eps[rng.integers(len(eps))]
         drive = drives[ep.drive]
         hidden = (episode_rows(model, drive, ep)[:, -1] - mean) / std         # [n, D]
@@ -133,16 +129,10 @@ def fit_bridge(model: DSDrive, drives: list[DriveSamples], opts: BridgeFitOption
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         optim.step()
-        sched.step()
-        step += 1
         history.append({"total": float(loss.detach()), "waypoints": float(l_wp.detach()),
                         "end": float(l_end.detach())})
-        spent = time.perf_counter() - t0
-        if opts.time_budget_s is not None and step == 5:      # fit the schedule to the budget
-            total[0] = max(step, min(total[0], int(opts.time_budget_s / (spent / step))))
-        progress(step, total[0], history[-1])
-        if opts.time_budget_s is not None and spent > opts.time_budget_s:
-            break
+        stop = sched.advance()
+        progress(sched.step, sched.total, history[-1])
     model.eval()
     for head in (model.waypoints_predictor, model.end_predictor):
         fold_input_norm(head, mean, std)

@@ -181,6 +181,30 @@ def trainable_parameters(model: DSDrive, planning: bool = True) -> list[torch.nn
     return params
 
 
+class Schedule:
+    """Linear warm-up then cosine to 0.1x over `total` steps; with a time budget, `total`
+    shrinks after `probe` steps to the steps that fit, and `advance` says stop once spent."""
+
+    def __init__(self, optim, steps: int, warmup: int, budget_s: float | None, probe: int):
+        self.total, self.warmup, self.budget_s, self.probe = steps, warmup, budget_s, probe
+        self.step, self.t0 = 0, time.perf_counter()
+        self.sched = torch.optim.lr_scheduler.LambdaLR(optim, self.factor)
+
+    def factor(self, s: int) -> float:
+        return (min(1.0, (s + 1) / self.warmup)
+                * (0.1 + 0.45 * (1 + math.cos(math.pi * min(s, self.total) / self.total))))
+
+    def advance(self) -> bool:
+        """After an optimizer step: step the rate; True when fitting should stop."""
+        self.sched.step()
+        self.step += 1
+        spent = time.perf_counter() - self.t0
+        if self.budget_s is not None and self.step == self.probe:
+            self.total = max(self.step, min(self.total, int(self.budget_s / (spent / self.step))))
+        over = self.budget_s is not None and spent > self.budget_s
+        return over or self.step >= self.total
+
+
 def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: FitOptions,
         progress: Callable[[int, int, dict], None] = lambda s, n, l: None,
         planning: bool = True) -> list[dict]:
@@ -192,12 +216,6 @@ def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: Fi
     if not planning:
         opts = replace(opts, lambda_wp=0.0, lambda_end=0.0)
     optim = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
-    total = [opts.steps]          # shrinks when a time budget cannot fit opts.steps
-
-    def lr_factor(s: int) -> float:      # linear warm-up, cosine to 0.1x over `total`
-        return (min(1.0, (s + 1) / opts.warmup)
-                * (0.1 + 0.45 * (1 + math.cos(math.pi * min(s, total[0]) / total[0]))))
-    sched = torch.optim.lr_scheduler.LambdaLR(optim, lr_factor)
     vocab = torch.from_numpy(data.vocabulary())
     if eos_id is not None:
         vocab = torch.unique(torch.cat([vocab, torch.tensor([eos_id])]))
@@ -208,11 +226,11 @@ def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: Fi
     others[vocab] = False
     others = torch.nonzero(others)[:, 0]
     norm = input_norm(data.hidden)
-    history, t0 = [], time.perf_counter()
     model.train()
     batches = data.batches(rng, opts.batch)
-    step = 0
-    while step < total[0]:
+    sched = Schedule(optim, opts.steps, opts.warmup, opts.time_budget_s, probe=3)
+    history, stop = [], False
+    while not stop:
         neg = others[torch.randperm(len(others), generator=gen)[:opts.negatives]]
         cand = torch.cat([vocab, neg])
         out = losses(model, next(batches), cand, bos_id, opts, norm)
@@ -220,15 +238,9 @@ def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: Fi
         out["total"].backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         optim.step()
-        sched.step()
         history.append({k: float(v.detach()) for k, v in out.items()})
-        step += 1
-        spent = time.perf_counter() - t0
-        if opts.time_budget_s is not None and step == 3:      # fit the schedule to the budget
-            total[0] = max(step, min(total[0], int(opts.time_budget_s / (spent / step))))
-        progress(step, total[0], history[-1])
-        if opts.time_budget_s is not None and spent > opts.time_budget_s:
-            break
+        stop = sched.advance()
+        progress(sched.step, sched.total, history[-1])
     model.eval()
     for head in (model.waypoints_predictor, model.end_predictor) if planning else ():
         fold_input_norm(head, *norm)
