@@ -1,4 +1,6 @@
-"""Fit the waypoint, end and reasoning heads on cached samples (DSDrive's loss).
+"""Fit the heads on the backbone rows of cached samples (DSDrive's loss); with
+planning=False the reasoning head alone, after training.bridge fitted llm_proj and the
+planning heads on whole episodes.
 
 loss = lambda1 * L1(waypoints) + lambda2 * CE(answer tokens) + lambda3 * CE(end), all
 teacher-forced. The backbone's token table is frozen and tied (answer embeddings and

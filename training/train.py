@@ -1,5 +1,7 @@
-"""`train` end to end: sources -> cached frozen features -> fitted heads -> held-out
-metrics -> a safetensors checkpoint in LMDrive's key names + a JSON report.
+"""`train` end to end: sources -> cached frozen features (Q-Former outputs) -> llm_proj
+and the planning heads fitted on whole episodes (training/bridge.py) -> the reasoning
+head on the new backbone rows (training/fit.py) -> held-out metrics -> a safetensors
+checkpoint in LMDrive's key names + a JSON report.
 
 Library code: raises TrainError / TrainingDataError (one line); cli/train_cmd.py prints.
 """
