@@ -17,7 +17,7 @@ from runtime.bundle import BundleError, load_bundle
 from tests.tiny_stages import ort_run
 
 MANIFEST_KEYS = {"format", "version", "created", "preset", "model", "stages", "embeddings",
-                 "tokenizer", "golden", "files", "versions", "weights", "accuracy"}
+                 "tokenizer", "golden", "files", "versions", "weights", "accuracy", "build"}
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +37,8 @@ def _copy(built, tmp_path):
 def test_manifest_follows_the_design_schema(built):
     m = json.loads((built.out / MANIFEST).read_text())
     assert set(m) == MANIFEST_KEYS
+    assert len(m["build"]["key"]) == 16 and set(m["build"]["inputs"]) == {
+        "options", "weights", "versions", "code"}
     assert (m["format"], m["version"], m["preset"]) == ("dsdrive-edge-bundle", 1, "tiny")
     assert set(m["stages"]) == set(STAGES)
     for name, st in m["stages"].items():

@@ -150,11 +150,9 @@ class BridgeInput(torch.nn.Module):
 
     def forward(self, front, left, right, rear, focus, lidar, num_points, speed,
                 instruction_ids, instruction_mask):
-        m = self.model
-        visual = m.ln_vision(m.visual_encoder(front, left, right, rear, focus, lidar,
-                                              num_points, speed))            # [1, 106, 256]
-        return m.Qformer(m.query_tokens.expand(1, -1, -1), visual, instruction_ids,
-                         instruction_mask)                                    # [1, 4, H]
+        sensors = dict(zip(SENSOR_INPUTS, (front, left, right, rear, focus, lidar,
+                                           num_points, speed)))
+        return self.model.bridge_input(sensors, instruction_ids, instruction_mask)
 
 
 class FrameEncoder:

@@ -46,11 +46,16 @@ class DSDrive(nn.Module):
     def encode_frame(self, sensors: dict[str, torch.Tensor], instruction_ids: torch.Tensor,
                      instruction_mask: torch.Tensor) -> torch.Tensor:
         """One frame's sensors + the instruction [1,64] -> 4 backbone tokens [1, 4, D]."""
+        return self.llm_proj(self.bridge_input(sensors, instruction_ids, instruction_mask))
+
+    def bridge_input(self, sensors: dict[str, torch.Tensor], instruction_ids: torch.Tensor,
+                     instruction_mask: torch.Tensor) -> torch.Tensor:
+        """encode_frame before llm_proj: the Q-Former's output [1, 4, 768] (the frozen part
+        of the encoder stage when training fits llm_proj)."""
         visual = self.visual_encoder(*(sensors[k] for k in SENSOR_INPUTS))   # [1, 106, 256]
         visual = self.ln_vision(visual)
         queries = self.query_tokens.expand(visual.shape[0], -1, -1)
-        out = self.Qformer(queries, visual, instruction_ids, instruction_mask)  # [1, 4, 768]
-        return self.llm_proj(out)
+        return self.Qformer(queries, visual, instruction_ids, instruction_mask)
 
     def heads(self, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Final-norm hidden [B, D] -> waypoints [B, 5, 2] (m), end logits [B, 2]."""
