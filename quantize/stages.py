@@ -27,17 +27,20 @@ from edge.contract import StageSpec, max_reason_t, stage_specs
 
 
 class EncoderStage(nn.Module):
-    """Sensors + instruction -> frame_tokens [1, 4, D]: vision, ln_vision, Q-Former, llm_proj."""
+    """Sensors + instruction -> frame_tokens [1, 4, D]: vision, ln_vision, Q-Former, llm_proj.
+    project=False stops before llm_proj: the Q-Former's output [1, 4, 768], the frozen part
+    that training caches (training/features.py)."""
 
-    def __init__(self, model: DSDrive):
+    def __init__(self, model: DSDrive, project: bool = True):
         super().__init__()
-        self.model = model
+        self.model, self.project = model, project
 
     def forward(self, front, left, right, rear, focus, lidar, num_points, speed,
                 instruction_ids, instruction_mask):
         sensors = dict(zip(SENSOR_INPUTS, (front, left, right, rear, focus, lidar,
                                            num_points, speed)))
-        return self.model.encode_frame(sensors, instruction_ids, instruction_mask)
+        encode = self.model.encode_frame if self.project else self.model.bridge_input
+        return encode(sensors, instruction_ids, instruction_mask)
 
 
 def grouped_cached_attention(attn: Attention, x, cos, sin, past_ok, causal, past_k, past_v):

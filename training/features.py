@@ -140,27 +140,13 @@ class DriveSamples:
                             z["waypoints"], z["end"], z["speed"], z["frame"], lists["answers"])
 
 
-class BridgeInput(torch.nn.Module):
-    """Sensors + instruction -> the Q-Former's output [1, 4, H]: the encoder stage without
-    llm_proj (the frozen part of it; training fits llm_proj)."""
-
-    def __init__(self, model: DSDrive):
-        super().__init__()
-        self.model = model
-
-    def forward(self, front, left, right, rear, focus, lidar, num_points, speed,
-                instruction_ids, instruction_mask):
-        sensors = dict(zip(SENSOR_INPUTS, (front, left, right, rear, focus, lidar,
-                                           num_points, speed)))
-        return self.model.bridge_input(sensors, instruction_ids, instruction_mask)
-
-
 class FrameEncoder:
     """Frame + instruction -> the Q-Former's output [4, H], in PyTorch or (much faster on
     CPU for the full-size vision encoder) its exported fp32 ONNX graph."""
 
     def __init__(self, model: DSDrive, onnx_path: Path | None = None, threads: int = 2):
-        self.module, self.session = BridgeInput(model).eval(), None
+        from quantize.stages import EncoderStage
+        self.module, self.session = EncoderStage(model, project=False).eval(), None
         if onnx_path is not None:
             from runtime.stages import cpu_session
             self.session = cpu_session(onnx_path, threads)     # fixed shapes: one frame
@@ -177,18 +163,20 @@ class FrameEncoder:
 
 
 def export_encoder(model: DSDrive, path: Path, example: dict[str, np.ndarray]) -> Path:
-    """BridgeInput at fp32 ONNX (quantize's exporter for the encoder stage, with its
-    attention fusion; the stage's inputs, one output `bridge` [1, 4, H]) as
-    `path` (a folder: encoder.onnx + its external data), written whole or not at all."""
+    """The encoder stage without llm_proj (EncoderStage(project=False)) at fp32 ONNX
+    (quantize's exporter, with its attention fusion; the stage's inputs, one output
+    `bridge` [1, 4, H]) as `path` (a folder: encoder.onnx + its external data), written
+    whole or not at all."""
     from dataclasses import replace
     from edge.contract import TensorSpec, stage_specs
     from quantize.export import export_stage
+    from quantize.stages import EncoderStage
     spec = stage_specs(model.cfg)["encoder"]
     out = TensorSpec("bridge", "float32", (1, 4, model.cfg.qformer.hidden))
     tmp = path.with_name(path.name + ".part")
     shutil.rmtree(tmp, ignore_errors=True)
-    export_stage(BridgeInput(model).eval(), replace(spec, outputs=(out,)), example,
-                 tmp / "encoder.onnx")
+    export_stage(EncoderStage(model, project=False).eval(), replace(spec, outputs=(out,)),
+                 example, tmp / "encoder.onnx")
     os.replace(tmp, path)
     return path
 
