@@ -7,9 +7,9 @@ import sys, time, numpy as np
 from runtime.allowance import probe_gflops
 from runtime.bundle import load_bundle
 from runtime.profiles import load_profile
-from runtime.stages import OrtStages
+from runtime.stages import BundleStages
 b = load_bundle(sys.argv[1]); prof = load_profile("cpu-2core")
-st = OrtStages(b, prof)
+st = BundleStages(b, prof)
 ins = {t.name: np.zeros(t.shape, t.dtype) for t in b.stages["encoder"].inputs}
 st.encode(ins)
 for k in range(3):

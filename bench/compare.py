@@ -7,7 +7,7 @@ One invocation, the same frames (SyntheticSource(seed=0, tick_hz=10)) for every 
    history. P(end) resets are off (HistoryConfig end_threshold 1.1): the heads are
    untrained, so a random P(end) would otherwise cut the history short.
 2. ours at fp32 / int8 / int4 / default through the real runtime.loop.Loop (built by
-   runtime.loop.build_loop: OrtStages, frame feed thread, reasoning on, a Collector
+   runtime.loop.build_loop: BundleStages, frame feed thread, reasoning on, a Collector
    observer) at a relaxed tick rate (period 1.5 x the measured planning cost + 0.3 s;
    the ticks before the window run back to back) so no measured tick is skipped or
    late: planning p50/p99 over the ticks around --frames, peak RSS (each variant in a
@@ -560,7 +560,9 @@ def markdown(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="smol")
-    ap.add_argument("--mixes", nargs="+", default=["fp32", "int8", "int4", "default"])
+    # MIX@TARGET (edge.targets): int8@orin is every stage on onnxruntime; a mix without a
+    # target is this host's (x86: OpenVINO for the stages where it measures faster)
+    ap.add_argument("--mixes", nargs="+", default=["fp32", "int8@orin", "int8", "int4", "default"])
     ap.add_argument("--frames", type=int, default=40, help="history length (frames)")
     ap.add_argument("--window", type=int, default=16, help="ticks measured around --frames")
     ap.add_argument("--ref-window", type=int, default=5, help="reference steps around --frames")
@@ -582,7 +584,7 @@ def main(argv=None) -> int:
         print(json.dumps(ours_worker(args.bundle, args.frames, args.window, args.threads, args.reps)))
         return 0
 
-    from compare_bundles import SHALLOW, build
+    from compare_bundles import SHALLOW, build, split_mix
     from quantize.precision import DEFAULT_MIX
     OUT.mkdir(parents=True, exist_ok=True)
     jpath, mpath = OUT / f"compare-{args.preset}.json", OUT / f"compare-{args.preset}.md"
@@ -625,8 +627,10 @@ def main(argv=None) -> int:
     # Bundles first (not timed against anything); 'default' is the default mix's bundle.
     built = {}
     for mix in args.mixes:
-        src = DEFAULT_MIX if mix == "default" else mix
-        label = f"{mix} (= {src} mix, same bundle)" if mix == "default" else mix
+        base, at, target = mix.partition("@")
+        src = (DEFAULT_MIX + at + target) if base == "default" else mix
+        label = f"{mix} (= {src} mix, same bundle)" if base == "default" else mix
+        label += "" if at else f" @{split_mix(mix)[1]}"
         if res["bundle_preset"] != args.preset:
             label += f" [{res['bundle_preset']}, measured]"
         v = res["variants"].setdefault(mix, {"label": label, "bundle_mix": src})

@@ -1,7 +1,7 @@
 """Bundles for bench/compare.py: built once with quantize.pipeline.build_bundle into a cache
 dir, reused when the manifest there says the same preset and precisions.
 
-    python bench/compare_bundles.py --preset smol --mixes int8 int4 fp32
+    python bench/compare_bundles.py --preset smol --mixes int8 int8@orin int4 fp32
 """
 from __future__ import annotations
 
@@ -54,21 +54,34 @@ def _tolerate_overflowing_perplexity() -> None:
     report.math = types.SimpleNamespace(**{**names, "exp": exp})
 
 
+def split_mix(mix: str) -> tuple[str, str]:
+    """'int8@orin' -> ('int8', 'orin'); a mix without '@' is for this host's target (on
+    x86: OpenVINO for the stages where it measures faster, edge.targets)."""
+    from edge.targets import host_target
+    name, _, target = mix.partition("@")
+    return name, target or host_target()
+
+
 def bundle_dir(preset: str, mix: str) -> Path:
-    return OUT / "bundles" / f"{preset}-{mix}"
+    return OUT / "bundles" / f"{preset}-{mix.replace('@', '-')}"
 
 
 def cached(preset: str, mix: str) -> Path | None:
-    """The cached bundle if its manifest matches preset + mix's precisions, else None."""
+    """The cached bundle if its manifest matches preset, target and the mix's precisions
+    (an OpenVINO encoder is fp32 whatever the mix asked), else None."""
     from quantize.precision import MIXES
     d = bundle_dir(preset, mix)
     try:
         m = json.loads((d / "manifest.json").read_text())
     except (OSError, ValueError):
         return None
-    want = MIXES[mix]
+    name, target = split_mix(mix)
+    want = dict(MIXES[name])
     got = {s: e.get("precision") for s, e in m.get("stages", {}).items()}
-    return d if m.get("preset") == preset and got == want else None
+    if m.get("stages", {}).get("encoder", {}).get("backend") == "openvino":
+        want["encoder"] = "fp32"
+    same = m.get("preset") == preset and m.get("target", {}).get("name") == target
+    return d if same and got == want else None
 
 
 def build(preset: str, mix: str, log=print) -> dict:
@@ -83,8 +96,9 @@ def build(preset: str, mix: str, log=print) -> dict:
     d = bundle_dir(preset, mix)
     d.parent.mkdir(parents=True, exist_ok=True)
     # The smallest accuracy evaluation the options allow: accuracy is not the bench's job.
-    opts = QuantizeOptions(preset=preset, precision=dict(MIXES[mix]), out=d, eval_episodes=1,
-                           eval_frames=1, calib_frames=2, reason_tokens=1)
+    name, target = split_mix(mix)
+    opts = QuantizeOptions(preset=preset, precision=dict(MIXES[name]), out=d, eval_episodes=1,
+                           eval_frames=1, calib_frames=2, reason_tokens=1, target=target)
     t0 = time.perf_counter()
     say = lambda kind, msg: log(f"  [{preset}-{mix}] {kind}: {msg}") if kind != "status" else None
     try:

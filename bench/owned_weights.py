@@ -2,7 +2,7 @@
 
 Writes one MatMul graph whose weight (--mb MB) is external data, then, each in a fresh
 interpreter, builds an onnxruntime session from the path (onnxruntime memory-maps the
-data) and from memory (runtime.stages.open_session, as OrtStages does: the data read and
+data) and from memory (runtime.stages.open_session, as BundleStages does: the data read and
 handed over with add_external_initializers_from_files_in_memory), runs it once, and prints creation
 time, resident set after, peak resident set, and how many mappings of the .data file are
 left (Linux: /proc). Not a test.

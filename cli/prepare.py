@@ -31,7 +31,7 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
     from edge.tokenizer import Tokenizer, TokenizerError
     from runtime.bundle import BundleError, load_bundle
     from runtime.profiles import AUTO, ProfileError, auto_profile, load_profile
-    from runtime.stages import OrtStages, golden_check
+    from runtime.stages import BundleStages, golden_check
     why = None
     try:
         if profile_name == AUTO:
@@ -46,7 +46,7 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
                          f"`dsdrive-edge quantize`")
     try:
         bundle = load_bundle(bundle_dir)
-        stages = OrtStages(bundle, profile)
+        stages = BundleStages(bundle, profile)
         errors = golden_check(bundle, stages)
         tokenizer = Tokenizer.from_file(bundle.tokenizer_path)
         _check_tokenizer(tokenizer, bundle, TokenizerError)

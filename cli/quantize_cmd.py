@@ -23,6 +23,7 @@ MAX_FRAMES_ARG = 10_000        # --eval-frames / --eval-instructions / --calib-f
 
 def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
     from cli.args import add_preset
+    from edge.targets import TARGETS, host_target
     from quantize.pipeline import QuantizeOptions as Q
     from quantize.precision import DEFAULT_SPEC
     p = subparsers.add_parser("quantize", help="export + quantize the model into a bundle",
@@ -32,6 +33,14 @@ def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
                    help="weight source per part (repeatable): backbone=smollm2|FILE.gguf|HF_DIR, "
                         "vision=FILE, lmdrive=FILE, reasoning=FILE (default: the preset's)")
     p.add_argument("--precision", default=DEFAULT_SPEC, metavar="SPEC", help=PRECISION_HELP)
+    p.add_argument("--target", default=host_target(), choices=list(TARGETS),
+                   help="the device class the bundle is for: x86-cpu (OpenVINO for the stages "
+                        "where it measures faster on this host, onnxruntime for the rest) or "
+                        "orin (onnxruntime, TensorRT / CUDA) (default: this host's, "
+                        f"{host_target()})")
+    p.add_argument("--backend", metavar="STAGE=BACKEND", default=None,
+                   help="fix stages' backends instead of timing them, comma-separated, e.g. "
+                        "'encoder=onnxruntime,backbone=openvino'")
     p.add_argument("--out", metavar="DIR", help=f"bundle directory (default: the default bundle "
                                                 f"for {Q.preset}, bundles/<preset>-<mix> "
                                                 f"otherwise)")
@@ -107,17 +116,31 @@ class Progress:
 
 def summary_table(result) -> str:
     m = result.manifest
-    rows = [f"{'stage':<12}{'precision':<11}{'MB':>9}{'golden atol':>13}  method"]
+    rows = [f"{'stage':<12}{'precision':<11}{'backend':<13}{'MB':>9}{'golden atol':>13}  method"]
     for name, st in m["stages"].items():
         passes = st["quantization"].get("passes", [])
-        method = " + ".join(_method(p) for p in passes) or "-"
-        rows.append(f"{name:<12}{st['precision']:<11}{result.sizes[name] / 2**20:>9.1f}"
+        method = (" + ".join(_method(p) for p in passes) or st["quantization"].get("method")
+                  or "-")
+        rows.append(f"{name:<12}{st['precision']:<11}{st.get('backend', '-'):<13}"
+                    f"{result.sizes[name] / 2**20:>9.1f}"
                     f"{m['golden']['tolerance'][name]:>13.2e}  {method}")
     emb = m["files"][m["embeddings"]["file"]]["bytes"]
     total = sum(f["bytes"] for f in m["files"].values())
     rows.append(f"{'embeddings':<12}{m['embeddings']['dtype']:<11}{emb / 2**20:>9.1f}"
                 f"{'':>13}  token table (read into memory at run time)")
     rows.append(f"{'bundle':<23}{total / 2**20:>9.1f}{'':>13}  all files")
+    target = m.get("target", {})
+    mb = target.get("resident_mb", {})
+    timed = [f"{n} onnxruntime {ms['onnxruntime']:.1f} ms {mb[n]['onnxruntime']:.0f} MB / "
+             f"OpenVINO {ms['openvino']:.1f} ms {mb[n]['openvino']:.0f} MB -> "
+             f"{m['stages'][n]['backend']}" for n, ms in target.get("measured_ms", {}).items()]
+    if target:
+        rows.append(f"target {target['name']}"
+                    + (f"; measured here (one call, median; resident memory added): "
+                       f"{'; '.join(timed)}" if timed else "")
+                    + (f"; fixed: {', '.join(f'{k}={v}' for k, v in target['fixed'].items())}"
+                       if target.get("fixed") else "")
+                    + (f"; {target['note']}" if target.get("note") else ""))
     return "\n".join(rows)
 
 
@@ -145,13 +168,15 @@ def _options(args):
     from quantize.bundle_writer import BundleWriteError, check_out_dir
     from quantize.pipeline import QuantizeOptions
     from quantize.precision import parse_precision
+    from quantize.target import parse_backends
     from quantize.workdir import check_workdir
     if args.preset not in PRESETS:
         raise UsageError(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}")
     try:
         precision = parse_precision(args.precision)
         weights = WeightSources.parse(args.weights) if args.weights else None
-    except ValueError as e:            # PrecisionError, a bad --weights item
+        backends = parse_backends(args.backend, args.target)
+    except ValueError as e:            # PrecisionError, a bad --weights or --backend item
         raise UsageError(str(e)) from None
     for n, v in (("--eval-frames", args.eval_frames), ("--eval-instructions", args.eval_instructions),
                  ("--calib-frames", args.calib_frames)):
@@ -172,7 +197,8 @@ def _options(args):
     return QuantizeOptions(preset=args.preset, weights=weights, precision=precision, out=out,
                            workdir=workdir, eval_episodes=args.eval_instructions,
                            eval_frames=args.eval_frames, calib_frames=args.calib_frames,
-                           max_waypoint_error=args.max_waypoint_error)
+                           max_waypoint_error=args.max_waypoint_error, target=args.target,
+                           backends=backends)
 
 
 def _with_heads(opts, path: Path):

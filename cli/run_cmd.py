@@ -309,8 +309,13 @@ def _run_main(args, signals: SignalStop) -> int:
     errors, tokenizer, source = p.golden_errors, p.tokenizer, p.source
     if p.profile_why:
         say(p.profile_why)
-    say(f"bundle {bundle_dir} ({bundle.config.name}, "
-        f"{', '.join(sorted({s.precision for s in bundle.stages.values()}))}); golden check ok "
+    about = [bundle.config.name, ", ".join(sorted({s.precision for s in bundle.stages.values()}))]
+    if bundle.target:
+        about.append(f"target {bundle.target}")
+    on_ov = [n for n, b in stages.backends.items() if b == "openvino"]
+    if on_ov:
+        about.append(f"on OpenVINO: {', '.join(on_ov)}")
+    say(f"bundle {bundle_dir} ({'; '.join(about)}); golden check ok "
         f"(max err {max(errors.values()):.2g})")
     for note in stages.notes:
         say(f"note: {note}")

@@ -36,6 +36,7 @@ class StageArtifact:
     model: onnx.ModelProto | Path       # a graph (external data loaded) or its .onnx file
     precision: str                      # "fp32" | "int8" | "int4"
     quantization: dict = field(default_factory=dict)   # settings, recorded as given
+    backend: str = "onnxruntime"        # the runtime the graph is built for (edge.targets)
 
 
 def versions() -> dict[str, str]:
@@ -50,8 +51,14 @@ def versions() -> dict[str, str]:
         own = version("dsdrive-edge")
     except Exception:
         own = "unknown"
+    try:
+        import openvino
+        openvino_version = openvino.__version__
+    except ImportError:
+        openvino_version = "not installed"
     return {"torch": torch_version, "onnx": onnx.__version__,
-            "onnxruntime": onnxruntime.__version__, "dsdrive_edge": own}
+            "onnxruntime": onnxruntime.__version__, "openvino": openvino_version,
+            "dsdrive_edge": own}
 
 
 def _dim(d) -> int | str:
@@ -248,6 +255,7 @@ def _write_files(tmp: Path, specs: dict[str, StageSpec], stages: dict[str, Stage
         art, spec = stages[name], specs[name]
         save_stage(load_stage_model(art.model), tmp / spec.file)
         manifest_stages[name] = {"file": spec.file, "precision": art.precision,
+                                 "backend": art.backend,
                                  "quantization": jsonable(art.quantization),
                                  **spec.io_dict()}
     all_fp32 = all(stages[n].precision == "fp32" for n in STAGES)
@@ -275,7 +283,8 @@ def file_table(root: Path) -> dict[str, dict]:
 def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArtifact],
                  embed_tokens: np.ndarray, tokenizer, golden: dict[str, np.ndarray],
                  golden_tolerance: dict[str, float], weights: dict[str, str],
-                 accuracy: dict, overwrite: bool = True, build: dict | None = None) -> Path:
+                 accuracy: dict, overwrite: bool = True, build: dict | None = None,
+                 target: dict | None = None) -> Path:
     """Write the bundle into out_dir (an old bundle of ours there is replaced whole when
     overwrite; anything else there is refused, see check_out_dir). Returns out_dir.
 
@@ -283,7 +292,8 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
     tokenizer.json to copy. golden: {"{stage}.in.{name}" | "{stage}.out.{name}": array}.
     embed_tokens [V, D]: fp32 when every stage is fp32, else stored as fp16.
     build: what the bundle was built from (quantize.build_key), kept as the manifest's
-    "build" for `quantize --reuse`.
+    "build" for `quantize --reuse`. target: {name, measured_ms, ...} (quantize.target),
+    the manifest's "target"; None writes none (every stage then must be onnxruntime's).
     """
     out_dir = Path(out_dir)
     specs = _check_inputs(out_dir, cfg, stages, embed_tokens, golden_tolerance, overwrite)
@@ -312,6 +322,8 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
             "weights": dict(weights),
             "accuracy": jsonable(accuracy),
         }
+        if target is not None:
+            manifest["target"] = jsonable(target)
         if build is not None:
             manifest["build"] = jsonable(build)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")

@@ -24,8 +24,10 @@ import numpy as np
 
 from edge.config import DEFAULT_PRESET, ModelConfig, get_preset
 from edge.contract import STAGES, Precision, StageSpec, stage_specs
+from edge.targets import ONNXRUNTIME, host_target
 from quantize.build_key import build_key
 from quantize.precision import DEFAULT_SPEC, PrecisionError, parse_precision, resolve_precision
+from quantize.target import TargetError, choose_backends, parse_backends
 from quantize.workdir import Workdir, WorkdirError, check_workdir
 
 FP32_ATOL = 1e-4          # fp32 graph vs PyTorch, per unit of output scale (max(1, |out|max))
@@ -56,6 +58,8 @@ class QuantizeOptions:
     max_waypoint_error: float | None = None   # m, against the p99 over all horizons
     exporter: str = "dynamo"
     seed: int = 1                             # SyntheticSource seed of the evaluation frames
+    target: str = field(default_factory=host_target)   # edge.targets: the graphs it runs best
+    backends: dict[str, str] = field(default_factory=dict)  # stage -> backend, fixed (not timed)
 
 
 @dataclass
@@ -137,25 +141,39 @@ def token_tables(model, precisions: dict[str, str]) -> tuple[np.ndarray, np.ndar
     return table32, (table32 if all_fp32 else table32.astype(np.float16))
 
 
-def golden_set(paths: dict[str, Path], specs, feeds: dict[str, dict], torch_outs: dict[str, dict],
-               precisions: dict[str, str]) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-    """golden.npz arrays ({stage}.in/out.{name}) from the bundle's own graphs, and the atol
-    per stage the runtime holds itself to.
+def golden_set(cfg: ModelConfig, paths: dict[str, Path], feeds: dict[str, dict],
+               torch_outs: dict[str, dict], precisions: dict[str, str],
+               backends: dict[str, str], settings: dict[str, dict]
+               ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """golden.npz arrays ({stage}.in/out.{name}) from the bundle's own graphs, each on its
+    backend, and the atol per stage the runtime holds itself to.
 
     fp32: 1e-4 x output scale (another host's fp32 kernels differ by rounding only).
-    Quantized: the graph's own distance from fp32 PyTorch on these inputs (at least the
-    fp32 atol): a host that lands farther from golden than quantization moved the graph
-    from fp32 is broken.
+    Quantized, or computed at bf16 by OpenVINO: the graph's own distance from fp32
+    PyTorch on these inputs (at least the fp32 atol): a host that lands farther from
+    golden than quantization moved the graph from fp32 is broken.
     """
+    from runtime.stages import BundleStages
+    stages = BundleStages.from_files(cfg, paths, None, backends, settings)
+    specs = stage_specs(cfg)
     golden, tol = {}, {}
     for name in STAGES:
-        outs = _ort_run(paths[name], specs[name], feeds[name])
+        outs = dict(zip([t.name for t in specs[name].outputs],
+                        stages.run_outputs(name, {t.name: feeds[name][t.name]
+                                                  for t in specs[name].inputs})))
         for k, v in feeds[name].items():
             golden[f"{name}.in.{k}"] = v
         for k, v in outs.items():
             golden[f"{name}.out.{k}"] = v
         base = FP32_ATOL * _scale(outs)
-        tol[name] = base if precisions[name] == Precision.FP32 else max(base, _max_abs(outs, torch_outs[name]))
+        exact = (precisions[name] == Precision.FP32
+                 and settings[name].get("inference_precision", "f32") == "f32")
+        tol[name] = base if exact else max(base, _max_abs(outs, torch_outs[name]))
+        if backends[name] != ONNXRUNTIME:
+            # The runtime's fallback (onnxruntime on the same graph, where OpenVINO is
+            # missing) computes it with other kernels: its distance is admitted too.
+            fallback = _ort_run(paths[name], specs[name], feeds[name])
+            tol[name] = max(tol[name], _max_abs(fallback, outs))
     return golden, tol
 
 
@@ -239,11 +257,13 @@ def reference_results(ref: Reference, data: Data, reason_tokens: int,
 
 def evaluate(ref: Reference, data: Data, ref_results, paths: dict[str, Path],
              precisions: dict[str, str], reason_tokens: int, label: str = "bundle",
-             status: Status = lambda m: None) -> dict:
-    """The accuracy report of the stage graphs at `paths` against reference_results."""
-    from quantize.report import OrtSide, compare, run_side
+             status: Status = lambda m: None, backends: dict[str, str] | None = None,
+             settings: dict[str, dict] | None = None) -> dict:
+    """The accuracy report of the stage graphs at `paths`, each on its backend (default
+    onnxruntime), against reference_results."""
+    from quantize.report import GraphSide, compare, run_side
     table32, table = token_tables(ref.model, precisions)
-    side = OrtSide(paths, ref.cfg, table, label=label)
+    side = GraphSide(paths, ref.cfg, table, label=label, backends=backends, settings=settings)
     cand = run_side(side, data.eval, _n_tokens(ref.cfg, reason_tokens), status)
     return compare(ref_results, cand, data.eval, ref.cfg, table32, side)
 
@@ -263,17 +283,21 @@ def check_accuracy(report: dict, max_waypoint_error: float | None) -> None:
 
 def write(out: Path, ref: Reference, data: Data, paths: dict[str, Path],
           precisions: dict[str, str], settings: dict[str, dict],
-          torch_outs: dict[str, dict], report: dict, build: dict | None = None) -> None:
+          torch_outs: dict[str, dict], report: dict, build: dict | None = None,
+          target: dict | None = None, backends: dict[str, str] | None = None) -> None:
     """The bundle at out: graphs, token table, tokenizer, golden set, manifest (with
-    `build`, what it was built from: quantize.build_key)."""
+    `build`, what it was built from: quantize.build_key; `target` and each stage's
+    backend, quantize.target)."""
     from quantize.bundle_writer import BundleWriteError, StageArtifact, write_bundle
-    golden, tol = golden_set(paths, stage_specs(ref.cfg), data.feeds, torch_outs, precisions)
-    arts = {n: StageArtifact(paths[n], precisions[n], settings[n]) for n in STAGES}
+    backends = backends or {n: ONNXRUNTIME for n in STAGES}
+    golden, tol = golden_set(ref.cfg, paths, data.feeds, torch_outs, precisions, backends,
+                             settings)
+    arts = {n: StageArtifact(paths[n], precisions[n], settings[n], backends[n]) for n in STAGES}
     try:
         write_bundle(Path(out), cfg=ref.cfg, stages=arts,
                      embed_tokens=token_tables(ref.model, precisions)[1],
                      tokenizer=ref.tokenizer, golden=golden, golden_tolerance=tol,
-                     weights=ref.provenance, accuracy=report, build=build)
+                     weights=ref.provenance, accuracy=report, build=build, target=target)
     except (BundleWriteError, OSError) as e:
         raise QuantizeError(f"writing the bundle to {out}: {e}") from None
 
@@ -299,6 +323,7 @@ def check_options(opts: QuantizeOptions) -> tuple[ModelConfig, dict[str, Precisi
         cfg = get_preset(opts.preset)
         precisions = resolve_precision(opts.precision)
         check_out_dir(Path(opts.out))
+        parse_backends(",".join(f"{k}={v}" for k, v in opts.backends.items()), opts.target)
         if opts.workdir is not None:
             check_workdir(Path(opts.workdir), Path(opts.out))
     except (ValueError, PrecisionError, BundleWriteError, WorkdirError) as e:
@@ -329,35 +354,45 @@ def build_bundle(opts: QuantizeOptions, progress: Progress = lambda kind, msg: N
 
 def _run_stages(opts: QuantizeOptions, cfg: ModelConfig, prec: dict[str, Precision],
                 work: Workdir, run: "_Steps") -> BuildResult:
-    """build -> read_data -> export -> fold_fuse -> quantize -> evaluate -> write -> verify."""
+    """build -> read_data -> export -> fold_fuse -> quantize -> choose_backends -> evaluate
+    -> write -> verify."""
     status = lambda m: run.progress("status", m)
     with run.step("model", f"building the {cfg.name} reference model"):
         ref = build(cfg, opts.weights)
     with run.step("data", "reading sensor frames (SyntheticSource) for calibration and "
                           "evaluation"):
         data = read_data(ref, opts.calib_frames, opts.eval_episodes, opts.eval_frames, opts.seed)
-    files, fused, final, settings = {n: s.file for n, s in stage_specs(cfg).items()}, {}, {}, {}
+    files, raw, fused, final, settings = ({n: s.file for n, s in stage_specs(cfg).items()},
+                                          {}, {}, {}, {})
     for name in STAGES:
         with run.step(f"export.{name}", f"exporting {name} (fp32, {opts.exporter})"):
-            raw = export(name, ref, data, work.graph("fp32", files[name]), opts.exporter)
-            fused[name] = fold_fuse(name, cfg, raw, data, work.graph("fused", files[name]))
+            raw[name] = export(name, ref, data, work.graph("fp32", files[name]), opts.exporter)
+            fused[name] = fold_fuse(name, cfg, raw[name], data, work.graph("fused", files[name]))
     for name in STAGES:
         with run.step(f"quantize.{name}", f"{name}: {prec[name]}"):
             final[name] = work.graph("quantized", files[name])
             settings[name] = quantize(name, prec[name], fused[name].path, final[name], data,
                                       work.scratch, status)
             settings[name]["exporter"] = opts.exporter
+    try:
+        backends, target = choose_backends(
+            opts, cfg, prec, {n: raw[n].path for n in STAGES}, final, settings, data.feeds,
+            lambda n: work.graph("openvino", files[n]), run.step, status)
+    except TargetError as e:
+        raise QuantizeError(str(e)) from None
     parity = {n: fused[n].parity for n in STAGES}
     with run.step("evaluate", "accuracy against the PyTorch fp32 reference"):
         report = evaluate(ref, data, reference_results(ref, data, opts.reason_tokens, status),
-                          final, prec, opts.reason_tokens, status=status)
+                          final, prec, opts.reason_tokens, status=status, backends=backends,
+                          settings=settings)
         report["precision"] = dict(prec)
+        report["backends"] = dict(backends)
         report["fp32_stage_parity_max_abs"] = parity
         work.save_report(report)
     check_accuracy(report, opts.max_waypoint_error)
     with run.step("write", f"writing the bundle to {opts.out}"):
         write(opts.out, ref, data, final, prec, settings,
-              {n: fused[n].torch_out for n in STAGES}, report, build_key(opts))
+              {n: fused[n].torch_out for n in STAGES}, report, build_key(opts), target, backends)
     with run.step("verify", "verifying the written bundle (runtime.bundle.load_bundle)"):
         bundle = verify(opts.out)
     sizes = {n: stage_bytes(final[n]) for n in STAGES}

@@ -9,7 +9,7 @@ perplexity of the backbone on a fixed English text.
 
 The reference side recomputes the whole sequence every step (the oracle). The candidate
 side drives the stage files through the runtime's own stage driver (runtime.driver:
-Planner and Reasoner over runtime.stages.OrtStages), so the report scores the path that
+Planner and Reasoner over runtime.stages.BundleStages), so the report scores the path that
 ships: the instruction and the strided frames stay in the backbone's KV cache, an
 off-stride newest frame is transient, prefill goes in chunks, the context rows and the
 repeat penalty are the runtime's; token embeddings from the bundle's table (fp16 unless
@@ -32,7 +32,7 @@ from edge.heads import p_end_from_logits
 from edge.history import (context_frames, context_rows, kept_frames, pad_instruction,
                           sequence_layout)
 from runtime.driver import Planner, Reasoner, cache_shape
-from runtime.stages import OrtStages
+from runtime.stages import BundleStages
 
 # Fixed English text for the backbone's perplexity (plain prose, ~640 tokens), scored in
 # windows of the backbone's KV cache length (text_window), each from position 0.
@@ -239,15 +239,17 @@ class TorchSide:
         return self.hidden(self.embed(ids))
 
 
-class OrtSide:
-    """Candidate stage files, driven as the runtime drives a bundle: runtime.stages.OrtStages
+class GraphSide:
+    """Candidate stage files, driven as the runtime drives a bundle: runtime.stages.BundleStages
+    (each stage on its backend, `backends`; its OpenVINO settings in `settings`)
     under runtime.driver's Planner and Reasoner. Each episode is one fresh history on both
     sides: the P(end) reset is off here (P(end) is scored on its own), the other history
     rules are the runtime's. Needs the EvalData's tokenizer (run_episode binds it)."""
 
     def __init__(self, paths: dict[str, Path], cfg: ModelConfig, table: np.ndarray,
-                 label: str = "onnx", threads: int | None = None):
-        self.stages = OrtStages.from_files(cfg, paths, threads)
+                 label: str = "onnx", threads: int | None = None,
+                 backends: dict[str, str] | None = None, settings: dict[str, dict] | None = None):
+        self.stages = BundleStages.from_files(cfg, paths, threads, backends, settings)
         self.cfg, self.label = cfg, label
         self.table = table                                  # [V, D] bundle dtype
         self._tokenizer = None
@@ -259,7 +261,7 @@ class OrtSide:
     def _bind(self, tokenizer) -> None:
         """A Planner and a Reasoner for this tokenizer (once)."""
         if tokenizer is None:
-            raise ValueError("OrtSide needs EvalData.tokenizer (eval_data sets it)")
+            raise ValueError("GraphSide needs EvalData.tokenizer (eval_data sets it)")
         if tokenizer is not self._tokenizer:
             history = dataclasses.replace(self.cfg.history, end_threshold=1.0)  # P(end) <= 1
             self.planner = Planner(self.stages, self.cfg, tokenizer, self.table, history=history)
@@ -309,7 +311,7 @@ class OrtSide:
 
 def run_side(side, data: EvalData, reason_tokens: int,
              progress: Callable[[str], None] = lambda s: None) -> SideResults:
-    """Every step of every episode through `side` (TorchSide or OrtSide)."""
+    """Every step of every episode through `side` (TorchSide or GraphSide)."""
     res = SideResults()
     for e_i, ep in enumerate(data.episodes):
         side.run_episode(ep, data, res, lambda i: progress(
@@ -342,7 +344,7 @@ def _nll(hiddens: list[np.ndarray], table: np.ndarray, windows: list[list[int]])
 
 
 def compare(ref: SideResults, cand: SideResults, data: EvalData, cfg: ModelConfig,
-            table: np.ndarray, cand_side: OrtSide | None = None) -> dict:
+            table: np.ndarray, cand_side: GraphSide | None = None) -> dict:
     """The report dict: reference vs candidate."""
     wp_r, wp_c = np.stack(ref.waypoints), np.stack(cand.waypoints)          # [N, 5, 2]
     err = np.linalg.norm(wp_c - wp_r, axis=-1)                              # [N, 5] m

@@ -27,7 +27,7 @@ from quantize.bundle_writer import BundleWriteError, check_dir, jsonable, read_m
 FORMAT = "dsdrive-edge-workdir"
 VERSION = 1
 MARKER = "dsdrive-workdir.json"
-GRAPH_DIRS = ("fp32", "fused", "quantized")       # in stage order
+GRAPH_DIRS = ("fp32", "fused", "quantized", "openvino")       # in stage order
 REPORT = "report.json"
 # What a graph folder may hold: quantize.export.save_model writes <stage>.onnx + .data.
 GRAPH_FILES = {f"{s}.onnx{ext}" for s in STAGES for ext in ("", ".data")}

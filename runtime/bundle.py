@@ -27,6 +27,7 @@ import numpy as np
 
 from edge.config import ConfigError, ModelConfig
 from edge.files import ZIP_MAGIC, read_npy, read_npy_header
+from edge.targets import BACKENDS, ONNXRUNTIME, TARGETS
 from edge.contract import (FORMAT, MANIFEST, STAGES, TOKENIZER_CONFIG, VERSION, Precision,
                            TensorSpec, io_mismatch, sha256_file, stage_specs)
 
@@ -58,6 +59,7 @@ class StageEntry:
     inputs: tuple[TensorSpec, ...]
     outputs: tuple[TensorSpec, ...]
     data_files: tuple[Path, ...]        # external-data files the graph reads
+    backend: str = "onnxruntime"        # the runtime the graph is built for (edge.targets)
 
     @property
     def weight_bytes(self) -> int:
@@ -80,6 +82,7 @@ class Bundle:
     tokenizer_path: Path
     golden_path: Path
     tolerance: dict[str, float]         # stage -> atol of the golden check
+    target: str | None = None           # edge.targets name; None: built before targets
 
     @property
     def weight_bytes(self) -> int:
@@ -116,7 +119,27 @@ def load_bundle(root: str | Path, verify_hashes: bool = True) -> Bundle:
                           f"[0, {MAX_TOLERANCE:g}] for each of {', '.join(STAGES)}")
     return Bundle(root=root, manifest=manifest, config=cfg, stages=stages, embeddings=emb,
                   tokenizer_path=tok, golden_path=golden_path,
-                  tolerance={k: float(v) for k, v in tol.items()})
+                  tolerance={k: float(v) for k, v in tol.items()},
+                  target=_read_target(root, manifest.get("target"), stages))
+
+
+def _read_target(root: Path, target, stages: dict[str, StageEntry]) -> str | None:
+    """The target the bundle was built for (edge.targets); None for a bundle written
+    before targets, whose stages are all onnxruntime's. Each stage's backend must be one
+    its target runs."""
+    if target is None:
+        if any(s.backend != ONNXRUNTIME for s in stages.values()):
+            raise BundleError(f"{root / MANIFEST}: stages name backends but no target")
+        return None
+    name = target.get("name") if isinstance(target, dict) else None
+    if name not in TARGETS:
+        raise BundleError(f"{root / MANIFEST}: target must be {{name: one of "
+                          f"{', '.join(TARGETS)}}}, got {str(target)[:60]}")
+    for s in stages.values():
+        if s.backend not in TARGETS[name]:
+            raise BundleError(f"{root / MANIFEST}: stage {s.name} backend {s.backend} is not "
+                              f"one target {name} runs ({', '.join(TARGETS[name])})")
+    return name
 
 
 def check_session_io(entry: StageEntry, session) -> None:
@@ -309,6 +332,9 @@ def _read_stages(root, real_root, stages: dict, files, cfg: ModelConfig) -> dict
         if st.get("precision") not in STAGE_PRECISIONS:
             raise BundleError(f"{where}: precision {st.get('precision')!r:.40} is not one of "
                               f"{', '.join(STAGE_PRECISIONS)}")
+        if st.get("backend", ONNXRUNTIME) not in BACKENDS:
+            raise BundleError(f"{where}: backend {st.get('backend')!r:.40} is not one of "
+                              f"{', '.join(BACKENDS)}")
         path = _listed(root, real_root, st["file"], files, f"stage {name}")
         inputs, outputs = _specs(st.get("inputs"), where), _specs(st.get("outputs"), where)
         _check_tensor_sizes(inputs + outputs, where)
@@ -321,7 +347,8 @@ def _read_stages(root, real_root, stages: dict, files, cfg: ModelConfig) -> dict
         data = tuple(_external_data(root, real_root, path, files))
         out[name] = StageEntry(name=name, path=path, precision=st["precision"],
                                quantization=dict(st.get("quantization") or {}),
-                               inputs=inputs, outputs=outputs, data_files=data)
+                               inputs=inputs, outputs=outputs, data_files=data,
+                               backend=st.get("backend", ONNXRUNTIME))
     return out
 
 

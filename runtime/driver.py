@@ -3,7 +3,7 @@ prefill, picks the context rows and applies the repeat penalty. No torch.
 
 The runtime's loop and the quantization report (quantize.report) both drive stages
 through it, so the report measures the path that ships. A stage backend is any object
-with encode / backbone / plan / reason_step (runtime.stages.OrtStages; test doubles in
+with encode / backbone / plan / reason_step (runtime.stages.BundleStages; test doubles in
 runtime.testing).
 
 - `Planner.plan_tick(frame)` (the loop) and `Planner.plan_inputs(sensors, instruction)`

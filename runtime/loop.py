@@ -112,7 +112,7 @@ def _preprocessor(profile) -> Preprocessor:
 class Loop:
     """Tick at the profile's rate: plan first, always; reason in the slack.
 
-    stages: OrtStages or anything with its interface (FakeStages, FaultyStages). source:
+    stages: BundleStages or anything with its interface (FakeStages, FaultyStages). source:
     an iterable of Frames. profile: a runtime.profiles.Profile (its `loop` settings).
     weight_bytes: the stage files' size, for the memory need. close() ends the frame
     reader and the preprocessing threads the loop started.
@@ -297,7 +297,7 @@ class Loop:
 def build_loop(bundle, profile, stages, source: Iterable[Frame], tokenizer,
                options: LoopOptions = LoopOptions()) -> Loop:
     """The loop over a verified bundle (runtime.bundle.Bundle: its model config, token
-    table and stage weights' size), its stage backend (runtime.stages.OrtStages, or any
+    table and stage weights' size), its stage backend (runtime.stages.BundleStages, or any
     object with that interface), a frame source and the bundle's tokenizer. `run`,
     `profile` and bench/compare.py build theirs here, so they cannot drift apart."""
     return Loop(stages, source, profile, cfg=bundle.config, tokenizer=tokenizer,

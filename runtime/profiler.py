@@ -14,10 +14,10 @@ from dataclasses import asdict
 
 import numpy as np
 
-from edge.config import TOKENS_PER_FRAME
 from edge.contract import ReasonPhase, Span, stage_specs
 from runtime.flops import GraphCost, count_graph
 from runtime.profiles import Profile, host_fingerprint, host_matches
+from runtime.stages import STEP_T
 from runtime.stats import SPAN_WINDOW, TickStats, summarize
 from runtime.verdict import Target, achieved, check, overall, project
 
@@ -40,7 +40,7 @@ class Collector(TickStats):
 
 # Tokens per call at which the cached stages are counted: the per-tick work is one
 # 4-token frame step of the backbone and one decode token of the reasoning head.
-COUNTED_T = {"backbone": TOKENS_PER_FRAME, "reason": 1}
+COUNTED_T = STEP_T
 
 
 def stage_shapes(cfg) -> dict[str, dict[str, tuple]]:
@@ -60,8 +60,11 @@ def count_stages(bundle) -> dict[str, GraphCost]:
 
 
 def build_report(profile: Profile, bundle, collector: Collector,
-                 costs: dict[str, GraphCost], start_report=None) -> dict:
-    """Everything the profile command prints and writes, with verdicts per target."""
+                 costs: dict[str, GraphCost], start_report=None,
+                 backends: dict[str, str] | None = None) -> dict:
+    """Everything the profile command prints and writes, with verdicts per target.
+    backends: the backend each stage ran on (BundleStages.backends; default: the
+    manifest's)."""
     host_is_device = host_matches(profile)
     stages = stage_rows(collector, costs, profile)
     tick = summarize(collector.planning_ms.values(), PS)
@@ -83,6 +86,8 @@ def build_report(profile: Profile, bundle, collector: Collector,
                  "fingerprint": asdict(host_fingerprint())},
         "bundle": {"dir": str(bundle.root), "preset": bundle.config.name,
                    "precisions": {n: s.precision for n, s in bundle.stages.items()},
+                   "target": bundle.target,
+                   "backends": dict(backends or {n: s.backend for n, s in bundle.stages.items()}),
                    "weight_bytes": bundle.weight_bytes},
         "ticks": {"measured": collector.ticks, "warmup_excluded": collector.warmup_ticks,
                   "deadline_misses_on_host": collector.misses, "faults": collector.faults,
@@ -184,7 +189,8 @@ def markdown(report: dict) -> str:
         "this host is NOT the profile's device: times below are this host's; device times are projected"
     out.append(f"# dsdrive-edge profile: {r['profile']} ({r['device']})\n")
     out.append(f"bundle {r['bundle']['dir']} ({r['bundle']['preset']}: "
-               + ", ".join(f"{k} {v}" for k, v in r["bundle"]["precisions"].items()) + ")  ")
+               + ", ".join(f"{k} {v} on {r['bundle']['backends'][k]}"
+                           for k, v in r["bundle"]["precisions"].items()) + ")  ")
     out.append(f"{host}; {r['ticks']['measured']} ticks measured after "
                f"{r['ticks']['warmup_excluded']} warm-up ticks\n")
     out.append("## Stage times on this host (ms per call)\n")

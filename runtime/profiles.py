@@ -22,6 +22,10 @@ cross-field rules:
 - `runtime.provider_options` may only name providers listed in `runtime.providers`. The
   options inside are the provider's own (strings, ints, floats, bools) and are passed to
   onnxruntime unchecked: the one place unknown keys are accepted.
+- `runtime.backends` (optional, default ["onnxruntime"]): the stage backends the device
+  runs (edge.targets.BACKENDS), most preferred first; `runtime.openvino` (optional): the
+  OpenVINO CPU plugin's own settings for its stages (e.g. INFERENCE_PRECISION_HINT),
+  passed on like provider_options.
 
 Schema (version 1): see `profiles/orin.toml` for a commented example.
 """
@@ -36,6 +40,8 @@ from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Callable, Mapping
+
+from edge.targets import BACKENDS, ONNXRUNTIME
 
 SCHEMA_VERSION = 1
 PRECISIONS = ("fp32", "fp16", "int8", "int4")   # keys of projection.compute_efficiency
@@ -82,6 +88,8 @@ class RuntimeSettings:
     intra_op_threads: int
     inter_op_threads: int
     provider_options: Mapping[str, Mapping[str, Any]] = field(hash=False)  # EP -> options (read-only)
+    backends: tuple[str, ...] = (ONNXRUNTIME,)      # stage backends, edge.targets
+    openvino: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}), hash=False)
 
 
 @dataclass(frozen=True)
@@ -233,7 +241,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, Check | None]]] = {
         "node_overhead_us": ("float", _upto(_non_negative, 1e6)),       # us
     },
 }
-_OPTIONAL = {("runtime", "provider_options")}
+_OPTIONAL = {("runtime", "provider_options"), ("runtime", "backends"), ("runtime", "openvino")}
 
 
 def _type_name(v) -> str:
@@ -288,17 +296,29 @@ def _provider_options(raw, providers, where: str) -> Mapping[str, Mapping[str, A
         if ep not in providers:
             raise ProfileError(f"{where}: runtime.provider_options.{ep} names a provider "
                                f"not in runtime.providers")
-        if not isinstance(opts, dict):
-            raise ProfileError(f"{where}: runtime.provider_options.{ep} must be a table")
-        for k, x in opts.items():
-            if not isinstance(x, (str, int, float, bool)):
-                raise ProfileError(f"{where}: runtime.provider_options.{ep}.{k} must be a "
-                                   f"string, number or bool, got {_type_name(x)}")
-            if isinstance(x, float) and not math.isfinite(x):
-                raise ProfileError(f"{where}: runtime.provider_options.{ep}.{k} must be "
-                                   f"finite, got {x}")
-        out[ep] = MappingProxyType(dict(opts))
+        out[ep] = _scalar_table(opts, f"runtime.provider_options.{ep}", where)
     return MappingProxyType(out)
+
+
+def _scalar_table(opts, key: str, where: str) -> Mapping[str, Any]:
+    """A table of a runtime's own settings: strings, finite numbers and bools only."""
+    if not isinstance(opts, dict):
+        raise ProfileError(f"{where}: {key} must be a table")
+    for k, x in opts.items():
+        if not isinstance(x, (str, int, float, bool)):
+            raise ProfileError(f"{where}: {key}.{k} must be a string, number or bool, "
+                               f"got {_type_name(x)}")
+        if isinstance(x, float) and not math.isfinite(x):
+            raise ProfileError(f"{where}: {key}.{k} must be finite, got {x}")
+    return MappingProxyType(dict(opts))
+
+
+def _backends(raw, where: str) -> tuple[str, ...]:
+    if (not isinstance(raw, list) or not raw or len(set(raw)) != len(raw)
+            or not all(isinstance(b, str) and b in BACKENDS for b in raw)):
+        raise ProfileError(f"{where}: runtime.backends must list, once each, some of "
+                           f"{', '.join(BACKENDS)}, got {str(raw)[:60]}")
+    return tuple(raw)
 
 
 def parse_profile(data: dict, name: str, where: str, path: str | None = None) -> Profile:
@@ -342,6 +362,8 @@ def parse_profile(data: dict, name: str, where: str, path: str | None = None) ->
     dev, rt, lp = values["device"], values["runtime"], values["loop"]
     rt["provider_options"] = _provider_options(
         data["runtime"].get("provider_options", {}), rt["providers"], where)
+    rt["backends"] = _backends(data["runtime"].get("backends", [ONNXRUNTIME]), where)
+    rt["openvino"] = _scalar_table(data["runtime"].get("openvino", {}), "runtime.openvino", where)
     period_ms = 1000.0 / lp["tick_hz"]
     if lp["planning_deadline_ms_p99"] > period_ms:
         raise ProfileError(f"{where}: loop.planning_deadline_ms_p99 {lp['planning_deadline_ms_p99']:g} "

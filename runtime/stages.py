@@ -1,6 +1,7 @@
-"""The four stages behind one narrow interface: the onnxruntime backend. No torch.
+"""The four stages behind one narrow interface, each on its backend (onnxruntime, or
+OpenVINO through runtime.ov_backend). No torch.
 
-Interface (what runtime.driver calls; OrtStages here, FakeStages and FaultyStages in
+Interface (what runtime.driver calls; BundleStages here, FakeStages and FaultyStages in
 runtime.testing implement it):
     encode(inputs)                      -> frame_tokens [4, D]
     backbone(embeds [T,D], past_len, cache) -> (hidden [T,D], new_key, new_value [L,1,KVH,T,hd])
@@ -20,7 +21,9 @@ import numpy as np
 
 from edge.heads import p_end_from_logits
 from edge.files import read_buffer, read_bytes
-from edge.contract import MAX_BACKBONE_T, STAGES, max_reason_t, stage_specs
+from edge.contract import MAX_BACKBONE_T, STAGES, TOKENS_PER_FRAME, max_reason_t, stage_specs
+from edge.targets import ONNXRUNTIME, OPENVINO, build_command, profile_target
+from runtime import ov_backend
 from runtime.bundle import (NPZ_ERRORS, Bundle, BundleError, NpzReader, StageEntry, _first_line,
                             check_session_io, onnx_external_locations_in)
 
@@ -30,6 +33,9 @@ PROVIDER_ALIASES = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvide
                     "tensorrt": "TensorrtExecutionProvider", "trt": "TensorrtExecutionProvider",
                     "coreml": "CoreMLExecutionProvider", "openvino": "OpenVINOExecutionProvider"}
 FIXED_SHAPE_STAGES = ("encoder", "plan_heads")   # memory patterns pay off only for fixed shapes
+# The token count a decoder stage is called with on nearly every call (the frame step,
+# the reasoning step): OpenVINO compiles a static model for it (runtime.ov_backend).
+STEP_T = {"backbone": TOKENS_PER_FRAME, "reason": 1}
 
 
 class StageError(RuntimeError):
@@ -42,6 +48,28 @@ def choose_providers(wanted: list[str], available: list[str]) -> tuple[list[str]
     chosen = [p for p in names if p in available and p != "CPUExecutionProvider"]
     missing = [p for p in names if p not in available]
     return chosen + ["CPUExecutionProvider"], missing
+
+
+def check_feeds(entry, feeds: dict[str, np.ndarray], t: int) -> None:
+    """StageError unless every input is a contiguous array of the table's dtype and shape
+    (the dynamic dimension at t)."""
+    for spec in entry.inputs:
+        arr = feeds[spec.name]
+        shape = tuple(t if isinstance(d, str) else d for d in spec.shape)
+        if arr.dtype.name != spec.dtype or arr.shape != shape or not arr.flags.c_contiguous:
+            raise StageError(f"{entry.name} input {spec.name}: {arr.dtype.name} "
+                             f"{list(arr.shape)}, expected contiguous {spec.dtype} {list(shape)}")
+
+
+class _OvBound:
+    """One stage on OpenVINO (runtime.ov_backend), called as _Bound is."""
+
+    def __init__(self, runner, entry):
+        self.runner, self.entry = runner, entry
+
+    def run(self, feeds: dict[str, np.ndarray], t: int = 0) -> dict[str, np.ndarray]:
+        check_feeds(self.entry, feeds, t)
+        return self.runner.run(feeds, t)
 
 
 class _Bound:
@@ -60,13 +88,9 @@ class _Bound:
             self.out[t.name] = (t, np.zeros(n, dtype=t.dtype))
 
     def run(self, feeds: dict[str, np.ndarray], t: int = 0) -> dict[str, np.ndarray]:
-        for name, spec in self.inputs.items():
-            arr = feeds[name]
-            shape = tuple(t if isinstance(d, str) else d for d in spec.shape)
-            if arr.dtype.name != spec.dtype or arr.shape != shape or not arr.flags.c_contiguous:
-                raise StageError(f"{self.entry.name} input {name}: {arr.dtype.name} "
-                                 f"{list(arr.shape)}, expected contiguous {spec.dtype} {list(shape)}")
-            self.io.bind_cpu_input(name, arr)
+        check_feeds(self.entry, feeds, t)
+        for name in self.inputs:
+            self.io.bind_cpu_input(name, feeds[name])
         views = {}
         for name, (spec, buf) in self.out.items():
             shape = tuple(t if isinstance(d, str) else d for d in spec.shape)
@@ -138,18 +162,65 @@ def cpu_session(path: Path, intra_threads: int | None = None, fixed_shapes: bool
     return open_session(ort, Path(path), so, providers=["CPUExecutionProvider"])
 
 
-class OrtStages:
-    """One onnxruntime InferenceSession per stage, configured from a device profile.
+def stage_backends(bundle: Bundle, profile, on_device: bool, openvino_installed: bool
+                   ) -> tuple[dict[str, str], list[str]]:
+    """({stage: the backend it runs on here}, notes). BundleError, on the profile's own
+    device, for a bundle built for another target or a stage whose backend the profile
+    does not run; elsewhere (a try-out or a projection on a host that is not the device)
+    such stages run on onnxruntime, said in a note."""
+    want = profile_target(profile.device.arch, profile.device.tegra)
+    allowed = profile.runtime.backends
+    fix = f"`{build_command(want)} --out DIR`"
+    if on_device and bundle.target is not None and bundle.target != want:
+        raise BundleError(f"{bundle.root}: built for target {bundle.target}; this "
+                          f"{profile.device.name} runs target {want} (build it: {fix})")
+    chosen, moved, missing = {}, [], []
+    for name, entry in bundle.stages.items():
+        b = entry.backend
+        if b not in allowed and on_device:
+            raise BundleError(f"{bundle.root}: stage {name} is built for {b}, which profile "
+                              f"{profile.name} does not run (build it: {fix})")
+        if b == OPENVINO and OPENVINO not in allowed:
+            moved.append(name)
+            b = ONNXRUNTIME
+        elif b == OPENVINO and not openvino_installed:
+            missing.append(name)
+            b = ONNXRUNTIME
+        chosen[name] = b
+    notes = []
+    if moved:
+        notes.append(f"stages {', '.join(moved)} are built for OpenVINO (target "
+                     f"{bundle.target}); profile {profile.name} runs onnxruntime, so they do "
+                     f"here, slower (on the device itself this bundle is refused: {fix})")
+    if missing:
+        notes.append(f"OpenVINO is not installed: stages {', '.join(missing)} run on "
+                     f"onnxruntime, slower (install it: {ov_backend.INSTALL})")
+    return chosen, notes
 
-    Providers: the profile's, in its order, those this onnxruntime build lacks left out
-    (listed in `unavailable` and `notes`). Threads: the profile's, capped at this host's
-    cores (oversubscribing a small host only adds contention). Graph optimisation level
-    ALL; memory patterns on for the fixed-shape stages only; the CPU arena on, so after a
-    warm-up at the largest shapes steady-state ticks allocate nothing big.
+
+class BundleStages:
+    """The four stages, each on the backend its graph is built for, configured from a
+    device profile.
+
+    Backends (edge.targets): a stage's manifest names the one it is built for. It runs
+    there when the profile's runtime.backends lists it and it is installed; otherwise on
+    onnxruntime (every stage graph is ONNX that onnxruntime runs), with one line in
+    `notes`. On the profile's own device (runtime.profiles.host_matches) a bundle built
+    for another target, or a stage for a backend the profile does not run, is refused
+    with the command that builds the right bundle (stage_backends).
+
+    onnxruntime: the profile's providers, in its order, those this build lacks left out
+    (listed in `unavailable` and `notes`); graph optimisation ALL; memory patterns for
+    the fixed-shape stages only; the CPU arena on, so after a warm-up at the largest
+    shapes steady-state ticks allocate nothing big. OpenVINO: runtime.ov_backend, with
+    the profile's runtime.openvino settings. Threads: the profile's, capped at this host's
+    cores (oversubscribing a small host only adds contention).
     """
 
-    def __init__(self, bundle: Bundle, profile, host_cores: int | None = None):
+    def __init__(self, bundle: Bundle, profile, host_cores: int | None = None,
+                 on_device: bool | None = None):
         import onnxruntime as ort
+        from runtime.profiles import host_matches
         self.bundle, self.cfg = bundle, bundle.config
         rt = profile.runtime
         self.providers, self.unavailable = choose_providers(list(rt.providers),
@@ -157,6 +228,7 @@ class OrtStages:
         opts = {PROVIDER_ALIASES.get(k.lower(), k): dict(v)
                 for k, v in rt.provider_options.items()}
         self.provider_options = [opts.get(p, {}) for p in self.providers]
+        self.openvino_config = dict(rt.openvino)
         cores = host_cores or os.cpu_count() or 1
         self.intra_threads = min(rt.intra_op_threads, cores)       # validated >= 1 by the profile
         self.inter_threads = min(rt.inter_op_threads, cores)
@@ -167,31 +239,45 @@ class OrtStages:
         if self.intra_threads < rt.intra_op_threads:
             self.notes.append(f"intra-op threads capped at this host's {cores} cores "
                               f"(profile asks {rt.intra_op_threads})")
+        on_device = host_matches(profile) if on_device is None else on_device
+        self.backends, notes = stage_backends(bundle, profile, on_device, ov_backend.available())
+        self.notes += notes
         self._open(ort, bundle.stages)
 
     @classmethod
-    def from_files(cls, cfg, paths: dict[str, Path], threads: int | None = None) -> "OrtStages":
+    def from_files(cls, cfg, paths: dict[str, Path], threads: int | None = None,
+                   backends: dict[str, str] | None = None,
+                   settings: dict[str, dict] | None = None) -> "BundleStages":
         """The four stages from stage files outside a bundle (the quantizer's candidates,
-        which the accuracy report drives): the CPU provider, `threads` intra-op threads
-        (None: onnxruntime's default), each session checked against edge.contract's table."""
+        which the accuracy report drives): onnxruntime's CPU provider or OpenVINO as
+        `backends` says (default: onnxruntime), with each stage's recorded `settings`
+        (the manifest's quantization: OpenVINO's inference precision), `threads` intra-op
+        threads (None: the runtime's default), each session checked against
+        edge.contract's table."""
         import onnxruntime as ort
         self = cls.__new__(cls)
         self.bundle, self.cfg = None, cfg
         self.providers, self.unavailable = ["CPUExecutionProvider"], []
-        self.provider_options, self.notes = [{}], []
+        self.provider_options, self.notes, self.openvino_config = [{}], [], {}
         self.intra_threads, self.inter_threads = threads, 1
+        self.backends = {n: (backends or {}).get(n, ONNXRUNTIME) for n in STAGES}
         specs = stage_specs(cfg)
-        self._open(ort, {n: StageEntry(n, Path(paths[n]), "", {}, specs[n].inputs,
-                                       specs[n].outputs, ()) for n in STAGES})
+        self._open(ort, {n: StageEntry(n, Path(paths[n]), "", dict((settings or {}).get(n, {})),
+                                       specs[n].inputs, specs[n].outputs, (), self.backends[n])
+                         for n in STAGES})
         return self
 
     def _open(self, ort, entries) -> None:
-        """A session, its I/O checked, and its bound buffers for each stage entry."""
+        """A session (onnxruntime, its I/O checked) or a compiled model (OpenVINO), and
+        its bound buffers, for each stage entry."""
         self.sessions = {}
         self._bound = {}
         max_t = {"encoder": 0, "backbone": MAX_BACKBONE_T, "plan_heads": 0,
                  "reason": max_reason_t(self.cfg)}
         for name, entry in entries.items():
+            if self.backends[name] == OPENVINO:
+                self._bound[name] = _OvBound(self._ov_runner(entry, STEP_T.get(name)), entry)
+                continue
             sess = self._session(ort, entry, fixed=name in FIXED_SHAPE_STAGES)
             check_session_io(entry, sess)
             self.sessions[name] = sess
@@ -201,6 +287,18 @@ class OrtStages:
                         "reason": np.zeros(max_reason_t(self.cfg) * d, np.float32)}
         self._past_len = np.zeros(1, np.int64)
         self._hidden = np.zeros((1, d), np.float32)
+
+    def _ov_runner(self, entry, static_t: int | None):
+        # The precision the stage was built and measured at (never the plugin's default,
+        # which is bf16 on AMX hosts), then the profile's settings.
+        config = {"INFERENCE_PRECISION_HINT": entry.quantization.get("inference_precision", "f32"),
+                  **self.openvino_config}
+        try:
+            return ov_backend.OvRunner(entry.path, [t.name for t in entry.inputs],
+                                       [t.name for t in entry.outputs], self.intra_threads,
+                                       config, static_t)
+        except ov_backend.OpenVinoError as e:
+            raise BundleError(str(e)) from None
 
     def _session(self, ort, entry, fixed: bool):
         so = session_options(ort, self.intra_threads, self.inter_threads, fixed)
@@ -212,6 +310,17 @@ class OrtStages:
         except Exception as e:       # onnxruntime raises its own Fail / InvalidGraph types
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise BundleError(f"{entry.path}: onnxruntime cannot load it ({first})") from None
+
+    def run_outputs(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """One stage on arbitrary inputs (the golden check): its outputs, in table order,
+        as arrays of their own."""
+        if name in self.sessions:
+            entry = self._bound[name].entry
+            return self.sessions[name].run([t.name for t in entry.outputs], feeds)
+        bound = self._bound[name]
+        t = feeds["embeds"].shape[1] if "embeds" in feeds else 0
+        out = bound.run(feeds, t)
+        return [np.array(out[t.name]) for t in bound.entry.outputs]
 
     # --- the interface ------------------------------------------------------------------
 
@@ -248,7 +357,7 @@ class OrtStages:
 GOLDEN_TOLERANCE_SCALE = 1.0
 
 
-def golden_check(bundle: Bundle, stages: OrtStages) -> dict[str, float]:
+def golden_check(bundle: Bundle, stages: BundleStages) -> dict[str, float]:
     """Run each stage on golden.npz inputs; max |err| per stage. BundleError past tolerance.
 
     Each golden array is read only after its .npy header matched the stage's I/O table
@@ -282,7 +391,7 @@ def golden_check(bundle: Bundle, stages: OrtStages) -> dict[str, float]:
                                   f"{GOLDEN_TOLERANCE_SCALE:g} x its output scale {scale:.3g} "
                                   f"(it would accept an all-zero output, or one of the wrong sign)")
             try:
-                got = stages.sessions[name].run([t.name for t in entry.outputs], feeds)
+                got = stages.run_outputs(name, feeds)
             except Exception as e:
                 raise BundleError(f"golden check: stage {name} failed to run ({e})") from None
             worst, where = 0.0, entry.outputs[0].name

@@ -35,9 +35,13 @@ def frames():
 @pytest.fixture(scope="session")
 def tiny_fp32_bundle(tmp_path_factory):
     """The tiny preset exported at fp32 by the real quantize pipeline (seeded weights)."""
+    from edge.contract import STAGES
     from quantize.pipeline import QuantizeOptions, build_bundle
     from quantize.precision import MIXES
     out = tmp_path_factory.mktemp("bundles") / "tiny-fp32"
+    # Every stage on onnxruntime, fixed (not timed), so that the tests built on it see
+    # the same bundle on every host; tests/test_backends.py builds the OpenVINO one.
     build_bundle(QuantizeOptions(preset="tiny", precision=MIXES["fp32"], out=out, eval_episodes=2,
-                                 eval_frames=3, calib_frames=2, reason_tokens=8))
+                                 eval_frames=3, calib_frames=2, reason_tokens=8,
+                                 target="x86-cpu", backends=dict.fromkeys(STAGES, "onnxruntime")))
     return out

@@ -206,9 +206,9 @@ def test_external_locations_match_onnx(bundle_dir):
 def test_stages_run_and_golden_check(bundle_dir):
     from runtime.kvcache import KVCache
     from runtime.profiles import load_profile
-    from runtime.stages import OrtStages, golden_check
+    from runtime.stages import BundleStages, golden_check
     b = load_bundle(bundle_dir)
-    st = OrtStages(b, load_profile("cpu-2core"))
+    st = BundleStages(b, load_profile("cpu-2core"))
     errs = golden_check(b, st)
     assert set(errs) == set(b.stages) and max(errs.values()) <= 1e-5
     cache = KVCache(b.stages["backbone"].input("past_key").shape)
@@ -223,14 +223,14 @@ def test_stages_run_and_golden_check(bundle_dir):
 
 def test_golden_mismatch_names_the_stage(bundle_dir):
     from runtime.profiles import load_profile
-    from runtime.stages import OrtStages, golden_check
+    from runtime.stages import BundleStages, golden_check
     g = dict(np.load(bundle_dir / "golden.npz"))
     g["plan_heads.out.waypoints"] = g["plan_heads.out.waypoints"] + 0.5
     np.savez(bundle_dir / "golden.npz", **g)
     _rehash(bundle_dir, "golden.npz")
     b = load_bundle(bundle_dir)
     with pytest.raises(BundleError, match=r"stage plan_heads \(waypoints\) max \|err\| 0.5"):
-        golden_check(b, OrtStages(b, load_profile("cpu-2core")))
+        golden_check(b, BundleStages(b, load_profile("cpu-2core")))
 
 
 # --- refusals ----------------------------------------------------------------------------
@@ -343,7 +343,7 @@ def test_graph_disagrees_with_manifest(bundle_dir):
     """A graph whose plan_heads input is 1 wider than the manifest (and design) say."""
     from edge.contract import stage_specs
     from runtime.profiles import load_profile
-    from runtime.stages import OrtStages
+    from runtime.stages import BundleStages
     spec = stage_specs(CFG)["plan_heads"]
     d = CFG.backbone.dim + 1
     bad = dataclasses.replace(spec, inputs=(dataclasses.replace(spec.inputs[0], shape=(1, d)),))
@@ -357,7 +357,7 @@ def test_graph_disagrees_with_manifest(bundle_dir):
     b = load_bundle(bundle_dir)
     with pytest.raises(BundleError, match=r"plan_heads.onnx: input hidden is float32 \[1, 65\] "
                                           r"in the graph, float32 \[1, 64\] in the manifest"):
-        OrtStages(b, load_profile("cpu-2core"))
+        BundleStages(b, load_profile("cpu-2core"))
 
 
 def test_no_directory(tmp_path):

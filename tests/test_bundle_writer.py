@@ -17,14 +17,18 @@ from runtime.bundle import BundleError, load_bundle
 from tests.tiny_stages import ort_run
 
 MANIFEST_KEYS = {"format", "version", "created", "preset", "model", "stages", "embeddings",
-                 "tokenizer", "golden", "files", "versions", "weights", "accuracy", "build"}
+                 "tokenizer", "golden", "files", "versions", "weights", "accuracy", "build",
+                 "target"}
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     out = tmp_path_factory.mktemp("bundles") / "tiny-int8"
+    # x86-cpu with every stage fixed on onnxruntime: the same graphs on every host (the
+    # OpenVINO stages: tests/test_backends.py)
     opts = QuantizeOptions(preset="tiny", precision=parse_precision("int8"), out=out,
-                           eval_episodes=2, eval_frames=2, calib_frames=2, reason_tokens=4)
+                           eval_episodes=2, eval_frames=2, calib_frames=2, reason_tokens=4,
+                           target="x86-cpu", backends=dict.fromkeys(STAGES, "onnxruntime"))
     return build_bundle(opts)
 
 
@@ -42,11 +46,14 @@ def test_manifest_follows_the_design_schema(built):
     assert (m["format"], m["version"], m["preset"]) == ("dsdrive-edge-bundle", 1, "tiny")
     assert set(m["stages"]) == set(STAGES)
     for name, st in m["stages"].items():
-        assert set(st) == {"file", "precision", "quantization", "inputs", "outputs"}
+        assert set(st) == {"file", "precision", "backend", "quantization", "inputs", "outputs"}
+        assert st["backend"] == "onnxruntime"
         assert st["file"] == f"{name}.onnx"
     assert m["stages"]["plan_heads"]["precision"] == "fp32"
     assert m["stages"]["backbone"]["quantization"]["passes"][0]["block_size"] == 32
-    assert set(m["versions"]) == {"torch", "onnx", "onnxruntime", "dsdrive_edge"}
+    assert set(m["versions"]) == {"torch", "onnx", "onnxruntime", "openvino", "dsdrive_edge"}
+    assert m["target"]["name"] == "x86-cpu" and m["target"]["measured_ms"] == {}
+    assert m["target"]["fixed"] == dict.fromkeys(STAGES, "onnxruntime")
     assert set(m["golden"]["tolerance"]) == set(STAGES)
     assert m["embeddings"] == {"file": "embed_tokens.npy", "dtype": "float16",
                                "shape": [m["model"]["backbone"]["vocab_size"],

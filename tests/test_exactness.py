@@ -18,7 +18,7 @@ from edge.tokenizer import Tokenizer
 from runtime.bundle import load_bundle
 from runtime.driver import Planner, Reasoner
 from runtime.profiles import load_profile
-from runtime.stages import OrtStages
+from runtime.stages import BundleStages
 
 TICKS = 60
 NOTICE = "Watch out for the cyclist on the right."
@@ -29,7 +29,7 @@ END_FROM_TICK = 40      # the P(end) threshold drops here (see below)
 
 def test_runtime_matches_reference_recomputation(tiny_fp32_bundle):
     bundle = load_bundle(tiny_fp32_bundle)
-    stages = OrtStages(bundle, load_profile("cpu-2core"))
+    stages = BundleStages(bundle, load_profile("cpu-2core"))
     tok = Tokenizer.from_file(bundle.tokenizer_path)
     model, _ = build_model(TINY)            # the same seeded weights the bundle was built from
     src = SyntheticSource(seed=0, instruction_every=30)

@@ -209,7 +209,7 @@ SOAK_TICKS, SOAK_WARMUP = 1500, 300
 
 
 def test_short_soak_through_onnxruntime_holds_memory_and_raises_nothing(soak_bundle):
-    """1,500 ticks of the tiny bundle through OrtStages with reasoning every 5 ticks, on
+    """1,500 ticks of the tiny bundle through BundleStages with reasoning every 5 ticks, on
     a FakeClock (no sleeping; each answer completes in its tick). After 300 warm-up
     ticks the resident set must not grow by more than 1 MB; no tick may raise."""
     # numpy advises the kernel to back arrays of 4 MB and more (the summary's rings among
@@ -227,13 +227,13 @@ def test_short_soak_through_onnxruntime_holds_memory_and_raises_nothing(soak_bun
 def _soak(soak_bundle):
     from runtime.bundle import load_bundle
     from runtime.loop import LoopOptions, build_loop
-    from runtime.stages import OrtStages
+    from runtime.stages import BundleStages
     from tests.test_bundle_loader import byte_tokenizer
     bundle = load_bundle(soak_bundle)
     prof = profile(reasoning_every_ticks=5)
     prof = dataclasses.replace(prof, runtime=dataclasses.replace(prof.runtime, intra_op_threads=1))
     clock = FakeClock(10.0)
-    loop = build_loop(bundle, prof, OrtStages(bundle, prof), frames(SOAK_TICKS), byte_tokenizer(),
+    loop = build_loop(bundle, prof, BundleStages(bundle, prof), frames(SOAK_TICKS), byte_tokenizer(),
                       LoopOptions(clock=clock, sleep=clock.sleep, preprocess=cheap_preprocess))
     loop.start(check_memory=False)
     raised, rss = 0, []

@@ -1,6 +1,6 @@
 """The accuracy report scores the path that ships.
 
-Its candidate side (quantize.report.OrtSide: the runtime's Planner and Reasoner over the
+Its candidate side (quantize.report.GraphSide: the runtime's Planner and Reasoner over the
 stage files, the stable prefix in the KV cache, an off-stride newest frame transient) is
 held against a direct recomputation of the same graphs: the whole sequence from position 0
 every step, in chunks of <= 64 from an empty cache (what the report did before it drove
@@ -20,7 +20,7 @@ from edge.contract import STAGES, stage_specs
 from edge.heads import p_end_from_logits
 from edge.tokenizer import Tokenizer
 from quantize.precision import quantize_stage
-from quantize.report import (OrtSide, TorchSide, compare, eval_data, run_side,
+from quantize.report import (GraphSide, TorchSide, compare, eval_data, run_side,
                              text_window)
 from runtime.bundle import load_bundle
 from runtime.stages import cpu_session
@@ -105,7 +105,7 @@ def setup(tiny_fp32_bundle, tmp_path_factory):
 def test_candidate_side_agrees_with_a_recomputation_of_the_same_graphs(setup, variant):
     bundle, tok, data, paths = setup
     table = bundle.embeddings
-    side = OrtSide(paths[variant], STRONG, table, label=variant)
+    side = GraphSide(paths[variant], STRONG, table, label=variant)
     got = run_side(side, data, REASON_TOKENS)
     oracle = Recompute(paths[variant], STRONG, table)
     step = 0
@@ -140,7 +140,7 @@ def test_fp32_candidate_matches_the_pytorch_reference(setup, tiny_model):
     """The report itself on fp32 graphs: what the exactness test holds for the loop."""
     bundle, tok, data, paths = setup
     ref = run_side(TorchSide(tiny_model), data, REASON_TOKENS)
-    side = OrtSide(paths["fp32"], TINY, bundle.embeddings)
+    side = GraphSide(paths["fp32"], TINY, bundle.embeddings)
     rep = compare(ref, run_side(side, data, REASON_TOKENS), data, TINY, bundle.embeddings, side)
     assert rep["samples"]["steps"] == 20
     assert rep["waypoint_error_m"]["all"]["max"] < 1e-3

@@ -1,0 +1,297 @@
+"""`quantize --target`: the graphs a target runs best, each stage's backend chosen by
+measurement on this host (edge.targets).
+
+- orin: every stage on onnxruntime (the graphs of quantize.precision).
+- x86-cpu: each stage also gets an OpenVINO graph (standard ONNX operators only):
+  - encoder: the fp32 export with BatchNorm folded; OpenVINO computes it in bf16 where
+    the CPU has it (AMX), else in fp32;
+  - backbone, reason at int8: weight-only int8, one symmetric scale per 32 input rows of
+    each output channel, as Cast -> Mul -> Reshape -> MatMul, which OpenVINO's CPU plugin
+    runs as compressed weights;
+    at fp32: the fp32 export;
+  - plan_heads, and int4 stages: onnxruntime only (no OpenVINO graph).
+  Both graphs are timed on this host, interleaved, on the stage's usual call (a frame for
+  the encoder, the 4-token frame step and the 1-token reasoning step on a half-full
+  cache), and the resident memory each adds is measured; OpenVINO's is kept when its
+  median is at least MARGIN faster and it adds at most MAX_EXTRA_MB more.
+`--backend STAGE=BACKEND` fixes a stage's backend instead of measuring it.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+from edge.contract import Precision, StageSpec
+from edge.targets import ONNXRUNTIME, OPENVINO, TARGETS
+
+MARGIN = 0.10                   # OpenVINO must be >= 10% faster (median) to be chosen,
+# and add at most this much resident memory over onnxruntime's (MB): the loop's memory is
+# a fixed budget. The smol backbone on OpenVINO (a static model for the 4-token step and a
+# dynamic one for the prefill, each with its weights) took ~660 MB against onnxruntime's
+# ~235 MB, for a frame step of 17 ms against 25 ms: a third of a second per tick is
+# not worth 400 MB on a 2 GB device whose tick is 0.6 s.
+MAX_EXTRA_MB = 256
+RUNS = {"encoder": 5, "backbone": 30, "plan_heads": 30, "reason": 30}
+WARMUP = 2
+MIN_WEIGHT_ELEMENTS = 4096      # smaller matmul weights stay fp32 (norm-sized, no gain)
+# Input rows per int8 scale. smol backbone, hidden-state cosine to fp32 on the golden
+# frame step (min over 4 tokens): one scale per output channel 0.99964, 64 rows 0.99949,
+# 32 rows 0.99980 (onnxruntime's MatMulNBits 8-bit, 32 rows asymmetric: 0.99951); the
+# 4-token step took 16.3 / 16.5 / 16.8 ms on OpenVINO (onnxruntime's: 24.9 ms).
+GROUP = 32
+DECODERS = ("backbone", "reason")
+
+
+class TargetError(ValueError):
+    """A target or backend choice that cannot be built (one line)."""
+
+
+@dataclass
+class Candidate:
+    """One stage graph for one backend."""
+    backend: str
+    path: Path
+    settings: dict = field(default_factory=dict)    # recorded in the manifest's quantization
+
+
+def parse_backends(spec: str | None, target: str) -> dict[str, str]:
+    """'encoder=openvino,reason=onnxruntime' -> {stage: backend}, each one `target` runs."""
+    from edge.contract import STAGES
+    if target not in TARGETS:
+        raise TargetError(f"unknown target {target!r}; known: {', '.join(TARGETS)}")
+    out = {}
+    for item in filter(None, (spec or "").split(",")):
+        stage, _, backend = item.strip().partition("=")
+        if stage not in STAGES or backend not in TARGETS[target]:
+            raise TargetError(f"--backend {item.strip()!r}: give STAGE=BACKEND with STAGE one of "
+                              f"{', '.join(STAGES)} and BACKEND one target {target} runs "
+                              f"({', '.join(TARGETS[target])})")
+        out[stage] = backend
+    return out
+
+
+def weight_only_int8(model: onnx.ModelProto, group: int = GROUP) -> int:
+    """Each MatMul whose right input is a 2-D initializer [K, N] of at least
+    MIN_WEIGHT_ELEMENTS reads it as int8 [K/g, g, N] -> Cast -> Mul(scale [K/g, 1, N]) ->
+    Reshape [K, N]: symmetric, scale = max |w| over each group of g input rows / 127 (one
+    group of K where g does not divide K). OpenVINO runs that chain as compressed weights;
+    onnxruntime folds it into fp32 weights at load. In place; returns the count."""
+    g = model.graph
+    inits = {i.name: i for i in g.initializer}
+    users = {}
+    for node in g.node:
+        for i in node.input:
+            users[i] = users.get(i, 0) + 1
+    nodes, count = [], 0
+    for node in g.node:
+        w_name = node.input[1] if node.op_type == "MatMul" and len(node.input) == 2 else None
+        if w_name in inits and users.get(w_name) == 1:
+            w = numpy_helper.to_array(inits[w_name])
+            if w.ndim == 2 and w.size >= MIN_WEIGHT_ELEMENTS and w.dtype == np.float32:
+                nodes += _int8_weight(g, inits[w_name], w, group if w.shape[0] % group == 0
+                                      else w.shape[0])
+                count += 1
+        nodes.append(node)
+    del g.node[:]
+    g.node.extend(nodes)
+    return count
+
+
+def _int8_weight(graph, init, w: np.ndarray, group: int) -> list:
+    """Replace initializer `init` (w [K, N]) with its int8 groups; the nodes that rebuild it."""
+    k, n = w.shape
+    wg = w.reshape(k // group, group, n)
+    scale = np.maximum(np.abs(wg).max(axis=1, keepdims=True), 1e-30) / 127.0     # [K/g, 1, N]
+    q = np.clip(np.round(wg / scale), -127, 127).astype(np.int8)
+    name = init.name
+    graph.initializer.remove(init)
+    graph.initializer.extend([numpy_helper.from_array(q, f"{name}_int8"),
+                              numpy_helper.from_array(scale.astype(np.float32), f"{name}_scale"),
+                              numpy_helper.from_array(np.array([k, n], np.int64), f"{name}_shape")])
+    return [helper.make_node("Cast", [f"{name}_int8"], [f"{name}_float"], name=f"{name}_cast",
+                             to=onnx.TensorProto.FLOAT),
+            helper.make_node("Mul", [f"{name}_float", f"{name}_scale"], [f"{name}_scaled"],
+                             name=f"{name}_scale_mul"),
+            helper.make_node("Reshape", [f"{name}_scaled", f"{name}_shape"], [name],
+                             name=f"{name}_reshape")]
+
+
+def standard_ops_only(model: onnx.ModelProto) -> str | None:
+    """The first operator outside the standard ONNX domain, or None."""
+    for node in model.graph.node:
+        if node.domain not in ("", "ai.onnx"):
+            return f"{node.domain}.{node.op_type}"
+    return None
+
+
+def openvino_candidate(name: str, precision: str, fp32_path: Path, dst: Path) -> Candidate | None:
+    """The stage's OpenVINO graph at dst from its fp32 export, or None (no such graph)."""
+    from quantize.export import save_model
+    from quantize.fold import fold_batchnorm
+    from runtime.ov_backend import bf16_supported
+    if name == "encoder" and precision in (Precision.FP32, Precision.INT8):
+        model = onnx.load(str(fp32_path))
+        folded = fold_batchnorm(model)
+        compute = "bf16" if bf16_supported() else "f32"
+        settings = {"method": "fp32 graph, BatchNorm folded, OpenVINO CPU plugin",
+                    "batchnorm_folded": folded, "inference_precision": compute}
+    elif name in DECODERS and precision == Precision.INT8:
+        model = onnx.load(str(fp32_path))
+        n = weight_only_int8(model)
+        settings = {"method": f"weight-only int8, symmetric, {GROUP}-row groups "
+                              f"(Cast -> Mul -> MatMul), OpenVINO CPU plugin",
+                    "bits": 8, "group_size": GROUP, "symmetric": True,
+                    "weights_quantized": n, "inference_precision": "f32"}
+    elif name in DECODERS and precision == Precision.FP32:
+        model = onnx.load(str(fp32_path))
+        settings = {"method": "fp32 graph, OpenVINO CPU plugin", "inference_precision": "f32"}
+    else:
+        return None
+    other = standard_ops_only(model)
+    if other:
+        raise TargetError(f"{name}: the OpenVINO graph has a non-standard operator {other}")
+    save_model(model, dst)
+    return Candidate(OPENVINO, dst, settings)
+
+
+def max_tokens(cfg, name: str) -> int:
+    """The largest token count a stage is called with (1 for fixed-shape stages)."""
+    from edge.contract import MAX_BACKBONE_T, max_reason_t
+    return {"backbone": MAX_BACKBONE_T, "reason": max_reason_t(cfg)}.get(name, 1)
+
+
+def timing_feeds(spec: StageSpec, example: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The stage's usual call: the example inputs, except that a decoder runs its step
+    (4 tokens for the backbone, 1 for the reasoning head) at a half-full cache."""
+    if spec.name not in DECODERS:
+        return example
+    from runtime.stages import STEP_T
+    t, d = STEP_T[spec.name], example["embeds"].shape[2]
+    cache = example["past_key"].shape
+    rng = np.random.default_rng(0)
+    return {"embeds": rng.standard_normal((1, t, d)).astype(np.float32),
+            "past_len": np.array([cache[3] // 2], np.int64),
+            "past_key": np.zeros(cache, np.float32), "past_value": np.zeros(cache, np.float32)}
+
+
+def _runner(spec: StageSpec, cand: Candidate, threads: int) -> Callable[[dict], object]:
+    from runtime.stages import FIXED_SHAPE_STAGES, STEP_T, cpu_session
+    if cand.backend == ONNXRUNTIME:
+        sess = cpu_session(cand.path, threads, fixed_shapes=spec.name in FIXED_SHAPE_STAGES)
+        return lambda feeds: sess.run(None, feeds)
+    from runtime.ov_backend import OvRunner
+    run = OvRunner(cand.path, [t.name for t in spec.inputs], [t.name for t in spec.outputs],
+                   threads, {"INFERENCE_PRECISION_HINT": cand.settings["inference_precision"]},
+                   STEP_T.get(spec.name))
+    return lambda feeds: run.run(feeds, feeds["embeds"].shape[1] if "embeds" in feeds else 0)
+
+
+def _largest_call(spec: StageSpec, feeds: dict[str, np.ndarray], max_t: int) -> dict:
+    """A decoder's step feeds widened to its largest call (the instruction prefill), so
+    that the resident memory counts the buffers that call needs."""
+    if "embeds" not in feeds:
+        return feeds
+    return dict(feeds, embeds=np.zeros((1, max_t, feeds["embeds"].shape[2]), np.float32),
+                past_len=np.zeros(1, np.int64))
+
+
+def resident_mb() -> float:
+    import psutil
+    return psutil.Process().memory_info().rss / 2**20
+
+
+def measure(spec: StageSpec, cands: list[Candidate], feeds: dict[str, np.ndarray],
+            threads: int | None = None, runs: int | None = None, max_t: int = 1
+            ) -> tuple[dict[str, float], dict[str, float]]:
+    """({backend: median ms of one call}, {backend: resident MB its runtime added}): each
+    candidate opened in turn (its memory: the process's resident growth over opening it
+    and its largest call, max_t tokens for a decoder), then timed, in turn (interleaved)."""
+    threads = threads or os.cpu_count() or 1
+    runners, memory = {}, {}
+    for c in cands:
+        before = resident_mb()
+        run = runners[c.backend] = _runner(spec, c, threads)
+        run(_largest_call(spec, feeds, max_t))
+        for _ in range(WARMUP):
+            run(feeds)
+        memory[c.backend] = resident_mb() - before
+    times = {b: [] for b in runners}
+    for _ in range(runs or RUNS[spec.name]):
+        for b, run in runners.items():
+            t0 = time.perf_counter()
+            run(feeds)
+            times[b].append((time.perf_counter() - t0) * 1e3)
+    return {b: statistics.median(ts) for b, ts in times.items()}, memory
+
+
+def pick(ms: dict[str, float], mb: dict[str, float] | None = None) -> str:
+    """OpenVINO when measured, at least MARGIN faster than onnxruntime and adding at most
+    MAX_EXTRA_MB of resident memory over it."""
+    ov, ort = ms.get(OPENVINO), ms.get(ONNXRUNTIME)
+    if ov is None or ort is None or ov > (1 - MARGIN) * ort:
+        return ONNXRUNTIME
+    extra = (mb or {}).get(OPENVINO, 0.0) - (mb or {}).get(ONNXRUNTIME, 0.0)
+    return OPENVINO if extra <= MAX_EXTRA_MB else ONNXRUNTIME
+
+
+def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: dict[str, Path],
+                    settings: dict[str, dict], feeds: dict[str, dict], openvino_path,
+                    step, status) -> tuple[dict[str, str], dict]:
+    """Each stage's backend for opts.target: an OpenVINO graph (at openvino_path(stage))
+    where the target runs OpenVINO and the stage has one, timed against onnxruntime's on
+    this host (step(name, message) wraps each timing) unless opts.backends fixes it.
+    Updates final, settings and prec for the stages that move; returns ({stage:
+    backend}, the manifest's target record). TargetError when it cannot."""
+    from edge.contract import STAGES, stage_specs
+    from runtime.ov_backend import INSTALL, OpenVinoError, available
+    backends = dict.fromkeys(STAGES, ONNXRUNTIME)
+    record = {"name": opts.target, "measured_ms": {}, "resident_mb": {},
+              "rule": f"OpenVINO where >= {MARGIN:.0%} faster and <= {MAX_EXTRA_MB} MB more "
+                      f"resident memory",
+              "fixed": dict(opts.backends)}
+    if OPENVINO not in TARGETS[opts.target]:
+        return backends, record
+    if not available():
+        if OPENVINO in opts.backends.values():
+            raise TargetError(f"--backend asks for OpenVINO, which is not installed "
+                              f"(install it: {INSTALL})")
+        status(f"OpenVINO is not installed: every stage stays on onnxruntime (install it: "
+               f"{INSTALL})")
+        record["note"] = "OpenVINO not installed when built"
+        return backends, record
+    specs = stage_specs(cfg)
+    for name in STAGES:
+        if opts.backends.get(name) == ONNXRUNTIME:
+            continue
+        ov = openvino_candidate(name, prec[name], fp32_paths[name], openvino_path(name))
+        if ov is None:
+            if name in opts.backends:
+                raise TargetError(f"--backend {name}=openvino: no OpenVINO graph for "
+                                  f"{name} at {prec[name]}")
+            continue
+        choice = opts.backends.get(name)
+        if choice is None:
+            ort = Candidate(ONNXRUNTIME, final[name], settings[name])
+            with step(f"target.{name}", f"{name}: timing onnxruntime and OpenVINO here"):
+                try:
+                    ms, mb = measure(specs[name], [ort, ov], timing_feeds(specs[name], feeds[name]),
+                                     max_t=max_tokens(cfg, name))
+                except (OpenVinoError, RuntimeError) as e:
+                    raise TargetError(f"{name}: timing the OpenVINO graph failed ({e})") from None
+                record["measured_ms"][name], record["resident_mb"][name] = ms, mb
+                choice = pick(ms, mb)
+                status(f"{name}: onnxruntime {ms[ONNXRUNTIME]:.1f} ms {mb[ONNXRUNTIME]:.0f} MB, "
+                       f"OpenVINO {ms[OPENVINO]:.1f} ms {mb[OPENVINO]:.0f} MB -> {choice}")
+        if choice == OPENVINO:
+            backends[name], final[name] = OPENVINO, ov.path
+            settings[name] = dict(ov.settings, exporter=settings[name].get("exporter"))
+            prec[name] = Precision.FP32 if name == "encoder" else prec[name]
+    return backends, record
