@@ -208,21 +208,74 @@ def resident_mb() -> float:
     return psutil.Process().memory_info().rss / 2**20
 
 
-def measure(spec: StageSpec, cands: list[Candidate], feeds: dict[str, np.ndarray],
+def _resident_added(spec: StageSpec, cand: Candidate, feeds: dict, max_t: int,
+                    threads: int) -> float:
+    """Resident MB this process grows by opening the candidate and running its largest
+    and its usual call. Meant for a fresh process (resident_added): in one that has freed
+    memory before, the allocator reuses it and the growth reads near 0."""
+    import onnxruntime  # noqa: F401  (the runtimes' own code is not the stage's)
+    if cand.backend == OPENVINO:
+        import openvino  # noqa: F401
+    before = resident_mb()
+    run = _runner(spec, cand, threads)
+    run(_largest_call(spec, feeds, max_t))
+    run(feeds)
+    return resident_mb() - before
+
+
+def resident_added(cfg, spec: StageSpec, cand: Candidate, feeds: dict, max_t: int,
+                   threads: int, timeout_s: float = 600) -> float:
+    """_resident_added in a fresh Python process (`python -m quantize.target`), its
+    inputs in a temporary folder: the preset's config, the candidate, the feeds (.npz)."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix="dsdrive-resident-") as tmp:
+        np.savez(Path(tmp) / "feeds.npz", **feeds)
+        job = {"config": cfg.to_dict(), "stage": spec.name, "backend": cand.backend,
+               "path": str(cand.path), "settings": cand.settings, "max_t": max_t,
+               "threads": threads}
+        (Path(tmp) / "job.json").write_text(json.dumps(job, default=str))
+        try:
+            done = subprocess.run([sys.executable, "-m", "quantize.target", tmp],
+                                  timeout=timeout_s, capture_output=True, text=True,
+                                  cwd=Path(__file__).resolve().parents[1])
+        except subprocess.TimeoutExpired:
+            raise TargetError(f"{spec.name}: measuring {cand.backend}'s memory took over "
+                              f"{timeout_s:g} s") from None
+    lines = done.stdout.strip().splitlines()
+    if done.returncode != 0 or not lines:
+        err = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise TargetError(f"{spec.name}: measuring {cand.backend}'s memory failed ({err})")
+    return float(lines[-1])
+
+
+def _resident_job(folder: str) -> None:
+    """The child side of resident_added: prints the MB."""
+    import json
+    from edge.config import ModelConfig
+    from edge.contract import stage_specs
+    job = json.loads((Path(folder) / "job.json").read_text())
+    spec = stage_specs(ModelConfig.from_dict(job["config"]))[job["stage"]]
+    with np.load(Path(folder) / "feeds.npz", allow_pickle=False) as z:
+        feeds = {k: z[k] for k in z.files}
+    cand = Candidate(job["backend"], Path(job["path"]), job["settings"])
+    print(_resident_added(spec, cand, feeds, job["max_t"], job["threads"]))
+
+
+def measure(cfg, spec: StageSpec, cands: list[Candidate], feeds: dict[str, np.ndarray],
             threads: int | None = None, runs: int | None = None, max_t: int = 1
             ) -> tuple[dict[str, float], dict[str, float]]:
-    """({backend: median ms of one call}, {backend: resident MB its runtime added}): each
-    candidate opened in turn (its memory: the process's resident growth over opening it
-    and its largest call, max_t tokens for a decoder), then timed, in turn (interleaved)."""
+    """({backend: median ms of one call}, {backend: resident MB its runtime adds, opened
+    with its largest call, max_t tokens for a decoder, in a fresh process}); the
+    candidates timed in turn (interleaved) in this one."""
     threads = threads or os.cpu_count() or 1
-    runners, memory = {}, {}
-    for c in cands:
-        before = resident_mb()
-        run = runners[c.backend] = _runner(spec, c, threads)
-        run(_largest_call(spec, feeds, max_t))
+    memory = {c.backend: resident_added(cfg, spec, c, feeds, max_t, threads) for c in cands}
+    runners = {c.backend: _runner(spec, c, threads) for c in cands}
+    for run in runners.values():
         for _ in range(WARMUP):
             run(feeds)
-        memory[c.backend] = resident_mb() - before
     times = {b: [] for b in runners}
     for _ in range(runs or RUNS[spec.name]):
         for b, run in runners.items():
@@ -282,7 +335,8 @@ def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: d
             ort = Candidate(ONNXRUNTIME, final[name], settings[name])
             with step(f"target.{name}", f"{name}: timing onnxruntime and OpenVINO here"):
                 try:
-                    ms, mb = measure(specs[name], [ort, ov], timing_feeds(specs[name], feeds[name]),
+                    ms, mb = measure(cfg, specs[name], [ort, ov],
+                                     timing_feeds(specs[name], feeds[name]),
                                      max_t=max_tokens(cfg, name))
                 except (OpenVinoError, RuntimeError) as e:
                     raise TargetError(f"{name}: timing the OpenVINO graph failed ({e})") from None
@@ -295,3 +349,8 @@ def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: d
             settings[name] = dict(ov.settings, exporter=settings[name].get("exporter"))
             prec[name] = Precision.FP32 if name == "encoder" else prec[name]
     return backends, record
+
+
+if __name__ == "__main__":          # resident_added's child: python -m quantize.target FOLDER
+    import sys
+    _resident_job(sys.argv[1])
