@@ -74,7 +74,6 @@ class OvRunner:
         cfg = dict(BASE_CONFIG, **(config or {}))
         if threads:
             cfg["INFERENCE_NUM_THREADS"] = int(threads)
-        self.config = cfg
         core = ov.Core()
         model = read_onnx(path)
         for side, want, ports in (("inputs", input_names, model.inputs),

@@ -244,11 +244,11 @@ def test_an_openvino_graph_that_disagrees_with_the_manifest_is_refused(ov_bundle
     from runtime.stages import BundleStages
     d = tmp_path / "b"
     shutil.copytree(ov_bundle, d)
-    # the backbone graph swapped for the reasoning head's (both valid ONNX, other I/O shapes
-    # are fine for OpenVINO; other names are not): rehash so the loader lets it through
+    # the backbone graph swapped for the planning heads' (valid ONNX with other input and
+    # output names), rehashed so that the loader lets it through to OpenVINO
+    import hashlib
     m = _manifest(d)
     (d / "backbone.onnx").write_bytes((d / "plan_heads.onnx").read_bytes())
-    import hashlib
     data = (d / "backbone.onnx").read_bytes()
     m["files"]["backbone.onnx"] = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
     _write_manifest(d, m)
