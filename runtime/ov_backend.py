@@ -9,7 +9,7 @@ reach it, as for onnxruntime, runtime.stages.open_session).
 A decoder stage is called at one token count far more often than any other (the
 backbone's 4-token frame step, the reasoning head's 1-token step). OpenVINO runs a graph
 compiled for a static shape faster than the dynamic one (the smol backbone's frame step,
-2 threads, this AVX2 host: 15.6 ms static, 20.2 ms dynamic, onnxruntime's 28.5 ms;
+2 threads, the 2-core AVX2 host: 24.0 ms static, 28.0 ms dynamic, onnxruntime's 29.6 ms;
 `python bench/backend_speed.py --workdir WD`), so such a stage gets two compiled models:
 the static one for that count and the dynamic one for the rest. Each keeps its own
 weights (they are not shared between compiled models): the smol backbone's two took
