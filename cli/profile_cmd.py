@@ -139,7 +139,8 @@ def profile_main(args) -> int:
     except (ImportError, ValueError, OSError) as e:
         return _err(f"cannot count the bundle's graphs: {e}")
     log = lambda msg: print(msg, file=sys.stderr, flush=True)   # progress off stdout
-    for line in (p.profile_why, host_note(p.profile), allowance and allowance.line()):
+    for line in (p.profile_why, *(f"note: {n}" for n in p.stages.notes), host_note(p.profile),
+                 allowance and allowance.line()):
         if line:
             log(line)
     collector = Collector(warmup_ticks=args.warmup_ticks)
