@@ -11,6 +11,10 @@ dequantized from them). "Aligned" can mislead both ways: float zero points (HQQ)
 the source grid almost exactly, while onnxruntime's integer zero points cannot sit on
 Q4_1's per-block offsets and turn them into one bias per block. The int4 mix (permuted K)
 is the number to expect from weights that were never 4-bit.
+
+A variant may also be a precision spec with '+' for ',' ("int8+encoder=fp32": the int8 mix
+with an fp32 encoder), which tells which stage an accuracy figure comes from; `--weights`
+takes quantize's PART=SOURCE items (the trained heads: lmdrive=FILE).
 """
 from __future__ import annotations
 
@@ -28,7 +32,8 @@ from edge.contract import STAGES, Precision
 from quantize.pipeline import (Data, QuantizeOptions, Reference, build, evaluate, export,
                                fold_fuse, read_data, reference_results, stage_bytes,
                                token_tables)
-from quantize.precision import MIXES, RECIPES, QuantContext, Recipe, quantize_stage
+from quantize.precision import (MIXES, RECIPES, QuantContext, Recipe, parse_precision,
+                                quantize_stage)
 
 Variant = dict[str, tuple[Precision, Recipe | None]]     # stage -> (precision, recipe or None
                                                           # for the table's)
@@ -44,6 +49,14 @@ def variants() -> dict[str, Variant]:
         "int4-aligned": {**mix("int4"), "backbone": (Precision.INT4, aligned("backbone")),
                          "reason": (Precision.INT4, aligned("reason"))},
     }
+
+
+def variant(name: str) -> Variant:
+    """A named variant, or a precision spec with '+' for ',' (PrecisionError if neither)."""
+    named = variants()
+    if name in named:
+        return named[name]
+    return {s: (p, None) for s, p in parse_precision(name.replace("+", ",")).items()}
 
 
 def time_stage(stage: str, path: Path, feeds: dict[str, np.ndarray], threads: int,
@@ -80,7 +93,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m quantize.measure",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default=d.preset)
-    ap.add_argument("--variants", default=",".join(variants()))
+    ap.add_argument("--variants", default=",".join(variants()),
+                    help="names, or precision specs with '+' for ',' (int8+encoder=fp32)")
+    ap.add_argument("--weights", action="append", default=[], metavar="PART=SOURCE",
+                    help="as quantize's; the preset's default weights with none")
     ap.add_argument("--eval-instructions", type=int, default=d.eval_episodes)
     ap.add_argument("--eval-frames", type=int, default=d.eval_frames)
     ap.add_argument("--calib-frames", type=int, default=d.calib_frames)
@@ -137,7 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     log = lambda m: print(m, file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    ref = build(get_preset(args.preset))
+    cfg = get_preset(args.preset)
+    variant_of = {name: variant(name) for name in args.variants.split(",")}
+    ref = build(cfg, weights_of(cfg, args.weights))
     data = read_data(ref, args.calib_frames, args.eval_instructions, args.eval_frames)
     work = Path(args.work or tempfile.mkdtemp(prefix="dsdrive-measure-"))
     fp32 = {}
@@ -150,9 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     ref_results = reference_results(ref, data, QuantizeOptions.reason_tokens)
     log(f"reference: {time.perf_counter() - t:.1f} s")
     builds = Builds(work, fp32, data, log)
-    results = {name: measure_variant(name, variants()[name], ref, data, ref_results, builds,
-                                     args, log)
-               for name in args.variants.split(",")}
+    results = {name: measure_variant(name, var, ref, data, ref_results, builds, args, log)
+               for name, var in variant_of.items()}
     print(format_tables(results, ref.cfg.name, args.threads))
     print()
     print(format_reports({k: v["accuracy"] for k, v in results.items()}))
@@ -161,6 +178,17 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.json).write_text(json.dumps({"preset": ref.cfg.name, "weights": ref.provenance,
                                                "results": results}, indent=2, default=float))
     return 0
+
+
+def weights_of(cfg, items: list[str]):
+    """--weights items on top of the preset's default weights (None: the default)."""
+    if not items:
+        return None
+    from dataclasses import replace
+    from edge.model.build import WeightSources, default_weights
+    given = WeightSources.parse(items)
+    base = default_weights(cfg)
+    return replace(base, **{k: v for k, v in vars(given).items() if v is not None})
 
 
 def format_tables(results: dict, preset: str, threads: int) -> str:

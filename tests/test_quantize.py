@@ -170,6 +170,22 @@ def test_cli_defaults_are_the_options_defaults():
     assert set(FIT_SCHEDULE) == set(PRESETS)          # every preset has its fit schedule
 
 
+def test_measure_variants_take_precision_specs_and_weights():
+    """`measure --variants int8+encoder=fp32` is the int8 mix with an fp32 encoder (which
+    stage an accuracy figure comes from); a bad spec is refused; --weights goes on top of
+    the preset's default weights."""
+    from edge.config import get_preset
+    from quantize.measure import variant, weights_of
+    assert {s: p for s, (p, _) in variant("int8+encoder=fp32").items()} == \
+        {**MIXES["int8"], "encoder": "fp32"}
+    assert variant("int4") == variant("int4")
+    with pytest.raises(PrecisionError):
+        variant("int8+wheels=fp32")
+    w = weights_of(get_preset("smol"), ["lmdrive=heads.safetensors"])
+    assert (w.backbone, w.lmdrive) == ("smollm2", "heads.safetensors")
+    assert weights_of(get_preset("smol"), []) is None
+
+
 def test_options_precision_takes_the_default_mix_for_stages_left_out():
     from quantize.precision import resolve_precision
     assert resolve_precision({"backbone": "int4"}) == {**MIXES["default"], "backbone": "int4"}
