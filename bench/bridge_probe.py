@@ -48,16 +48,23 @@ def features(model, tok, cfg, seeds: int, every: int, frames: int):
     return {p: np.array(v, np.float64) for p, v in rows.items()}, np.array(speed), np.array(seed_of)
 
 
-def loso_rmse(X: np.ndarray, v: np.ndarray, seeds: np.ndarray, lam: float) -> float:
-    """Kernel ridge (linear kernel, standardised features), each seed held out in turn."""
-    errs = []
+def loso_predict(X: np.ndarray, Y: np.ndarray, seeds: np.ndarray, lam: float) -> np.ndarray:
+    """Kernel ridge (linear kernel, standardised features) of Y [N] or [N, K] from X [N, F],
+    each seed's frames predicted by a fit on the other seeds' -> predictions, Y's shape."""
+    P = np.zeros(Y.shape, np.float64)
     for s in np.unique(seeds):
         tr, te = seeds != s, seeds == s
         mu, sd = X[tr].mean(0), X[tr].std(0) + 1e-6
         Z, Zt = (X[tr] - mu) / sd, (X[te] - mu) / sd
-        a = np.linalg.solve(Z @ Z.T + lam * np.eye(int(tr.sum())), v[tr] - v[tr].mean())
-        errs.append(((Zt @ Z.T @ a + v[tr].mean() - v[te]) ** 2).mean())
-    return float(np.sqrt(np.mean(errs)))
+        y0 = Y[tr].mean(0)
+        a = np.linalg.solve(Z @ Z.T + lam * np.eye(int(tr.sum())), Y[tr] - y0)
+        P[te] = Zt @ Z.T @ a + y0
+    return P
+
+
+def loso_rmse(X: np.ndarray, v: np.ndarray, seeds: np.ndarray, lam: float) -> float:
+    """Held-out rmse of loso_predict."""
+    return float(np.sqrt(((loso_predict(X, v, seeds, lam) - v) ** 2).mean()))
 
 
 def main() -> None:
