@@ -42,13 +42,22 @@ Variant = dict[str, tuple[Precision, Recipe | None]]     # stage -> (precision, 
 def variants() -> dict[str, Variant]:
     mix = lambda name: {s: (p, None) for s, p in MIXES[name].items()}
     aligned = lambda stage: RECIPES[(stage, Precision.INT4)].with_options(permute_k=False)
+    fp32_compute = lambda stage: RECIPES[(stage, Precision.INT8)].with_options(accuracy_level=1)
     return {
         "fp32": mix("fp32"),
         "int8": mix("int8"),
         "int4": mix("int4"),
         "int4-aligned": {**mix("int4"), "backbone": (Precision.INT4, aligned("backbone")),
                          "reason": (Precision.INT4, aligned("reason"))},
+        # the int8 mix with the backbone's and reason stage's MatMulNBits computing in fp32
+        # (accuracy_level 1) instead of quantizing activations to int8 per block (4)
+        "int8-fp32-compute": {**mix("int8"),
+                              "backbone": (Precision.INT8, fp32_compute("backbone")),
+                              "reason": (Precision.INT8, fp32_compute("reason"))},
     }
+
+
+DEFAULT_VARIANTS = ("fp32", "int8", "int4", "int4-aligned")
 
 
 def variant(name: str) -> Variant:
@@ -93,7 +102,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m quantize.measure",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default=d.preset)
-    ap.add_argument("--variants", default=",".join(variants()),
+    ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
                     help="names, or precision specs with '+' for ',' (int8+encoder=fp32)")
     ap.add_argument("--weights", action="append", default=[], metavar="PART=SOURCE",
                     help="as quantize's; the preset's default weights with none")
