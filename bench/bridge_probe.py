@@ -29,17 +29,25 @@ PLACES = ("encoder queries [6x256]", "encoder BEV mean [256]", "Q-Former out [4x
 
 
 @torch.no_grad()
+def encode(model, tok, cfg, f) -> tuple[torch.Tensor, torch.Tensor]:
+    """One frame through the frozen encoder -> (visual tokens [1, 106, 256], Q-Former output
+    [1, 4, 768])."""
+    s = {k: torch.from_numpy(v) for k, v in preprocess(f, np.random.default_rng(0)).items()}
+    ids, mask = pad_instruction(tok.encode(f.instruction), cfg.history.max_instruction_tokens)
+    vis = model.visual_encoder(*(s[k] for k in SENSOR_INPUTS))
+    q = model.Qformer(model.query_tokens, model.ln_vision(vis), torch.from_numpy(ids),
+                      torch.from_numpy(mask))
+    return vis, q
+
+
+@torch.no_grad()
 def features(model, tok, cfg, seeds: int, every: int, frames: int):
     rows, speed, seed_of = {p: [] for p in PLACES}, [], []
     for seed in range(seeds):
         src = SyntheticSource(seed=seed)
         for i in range(0, frames, every):
             f = src.frame_at(i)
-            s = {k: torch.from_numpy(v) for k, v in preprocess(f, np.random.default_rng(0)).items()}
-            ids, mask = pad_instruction(tok.encode(f.instruction), cfg.history.max_instruction_tokens)
-            vis = model.visual_encoder(*(s[k] for k in SENSOR_INPUTS))            # [1, 106, 256]
-            q = model.Qformer(model.query_tokens, model.ln_vision(vis), torch.from_numpy(ids),
-                              torch.from_numpy(mask))                               # [1, 4, 768]
+            vis, q = encode(model, tok, cfg, f)
             for place, x in zip(PLACES, (vis[0, -6:], vis[0, :100].mean(0), q[0],
                                          model.llm_proj(q)[0])):
                 rows[place].append(x.flatten().numpy())

@@ -32,13 +32,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bridge_probe import loso_predict
+from bridge_probe import encode, loso_predict
 from edge.config import get_preset
 from edge.drive import constant_velocity_waypoints
-from edge.history import pad_instruction
 from edge.model.build import build_model
-from edge.model.dsdrive import SENSOR_INPUTS
-from edge.sensors import preprocess
 from edge.sources import SyntheticSource
 from quantize.pipeline import load_tokenizer
 from training.features import parse_seeds
@@ -69,11 +66,7 @@ def samples(model, tok, cfg, seeds: list[int], every: int, frames: int):
         src = SyntheticSource(seed=seed)
         for i in range(0, frames, every):
             f = src.frame_at(i)
-            s = {k: torch.from_numpy(v) for k, v in preprocess(f, np.random.default_rng(0)).items()}
-            ids, mask = pad_instruction(tok.encode(f.instruction), cfg.history.max_instruction_tokens)
-            vis = model.visual_encoder(*(s[k] for k in SENSOR_INPUTS))            # [1, 106, 256]
-            q = model.Qformer(model.query_tokens, model.ln_vision(vis), torch.from_numpy(ids),
-                              torch.from_numpy(mask))                               # [1, 4, 768]
+            vis, q = encode(model, tok, cfg, f)                # [1, 106, 256], [1, 4, 768]
             vis_rows.append(vis[0].flatten().numpy())
             q_rows.append(q[0].flatten().numpy())
             state.append(truth_state(f))
