@@ -163,8 +163,13 @@ def main(argv: list[str] | None = None) -> int:
     log = lambda m: print(m, file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     cfg = get_preset(args.preset)
-    variant_of = {name: variant(name) for name in args.variants.split(",")}
-    ref = build(cfg, weights_of(cfg, args.weights))
+    try:                                    # PrecisionError or a bad --weights item
+        variant_of = {name: variant(name) for name in args.variants.split(",")}
+        weights = weights_of(cfg, args.weights)
+    except ValueError as e:
+        print(f"measure: {e}", file=sys.stderr)
+        return 2
+    ref = build(cfg, weights)
     data = read_data(ref, args.calib_frames, args.eval_instructions, args.eval_frames)
     work = Path(args.work or tempfile.mkdtemp(prefix="dsdrive-measure-"))
     fp32 = {}
