@@ -58,39 +58,35 @@ def truth_state(f) -> list[float]:
     return base + pairs
 
 
-@torch.no_grad()
-def samples(model, tok, cfg, seeds: list[int], every: int, frames: int):
-    """Per frame: the places, the true state, the ground truth, the speed and the seed."""
-    vis_rows, q_rows, state, wps, speed, seed_of = [], [], [], [], [], []
-    for seed in seeds:
-        src = SyntheticSource(seed=seed)
-        for i in range(0, frames, every):
-            f = src.frame_at(i)
-            vis, q = encode(model, tok, cfg, f)                # [1, 106, 256], [1, 4, 768]
-            vis_rows.append(vis[0].flatten().numpy())
-            q_rows.append(q[0].flatten().numpy())
-            state.append(truth_state(f))
-            wps.append(src.waypoints_at(i).reshape(-1))
-            speed.append(f.speed)
-            seed_of.append(seed)
-    return {"visual": np.array(vis_rows, np.float32), "qformer": np.array(q_rows, np.float32),
-            "state": np.array(state, np.float64), "wps": np.array(wps, np.float64),
-            "speed": np.array(speed), "seed": np.array(seed_of)}
-
-
-def truth_samples(seeds: list[int], every: int, frames: int) -> dict[str, np.ndarray]:
-    """samples()'s state, waypoints, speed and seed alone (no encoder)."""
+def truth_samples(seeds: list[int], every: int, frames: int,
+                  on_frame=lambda f: None) -> dict[str, np.ndarray]:
+    """Per frame: the true state, the ground truth [10], the speed and the seed;
+    on_frame(frame) sees each frame too."""
     state, wps, speed, seed_of = [], [], [], []
     for seed in seeds:
         src = SyntheticSource(seed=seed)
         for i in range(0, frames, every):
             f = src.frame_at(i)
+            on_frame(f)
             state.append(truth_state(f))
             wps.append(src.waypoints_at(i).reshape(-1))
             speed.append(f.speed)
             seed_of.append(seed)
     return {"state": np.array(state, np.float64), "wps": np.array(wps, np.float64),
             "speed": np.array(speed), "seed": np.array(seed_of)}
+
+
+def samples(model, tok, cfg, seeds: list[int], every: int, frames: int):
+    """truth_samples() with each frame's places: visual tokens and Q-Former output."""
+    vis_rows, q_rows = [], []
+
+    def encode_into(f):
+        vis, q = encode(model, tok, cfg, f)                # [1, 106, 256], [1, 4, 768]
+        vis_rows.append(vis[0].flatten().numpy())
+        q_rows.append(q[0].flatten().numpy())
+    got = truth_samples(seeds, every, frames, encode_into)
+    return {"visual": np.array(vis_rows, np.float32), "qformer": np.array(q_rows, np.float32),
+            **got}
 
 
 def cv_of(speed: np.ndarray) -> np.ndarray:
