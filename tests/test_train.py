@@ -126,3 +126,37 @@ def test_fold_input_norm_is_exact():
     want = head((xt - mean) / std)
     fold_input_norm(head, mean, std)
     torch.testing.assert_close(head(xt), want, rtol=1e-4, atol=1e-4)
+
+
+def _fake_drive(cfg, n=12, seed=0):
+    """A drive of n random samples in one episode (Q-Former outputs and targets)."""
+    from training.features import DriveSamples
+    rng = np.random.default_rng(seed)
+    return DriveSamples(
+        bridge=rng.standard_normal((n, 4, cfg.qformer.hidden)).astype(np.float32),
+        episode=np.zeros(n, np.int64), instructions=[[1, 2, 3]], notices=[[] for _ in range(n)],
+        waypoints=rng.standard_normal((n, 5, 2)).astype(np.float32) * 3,
+        end=rng.random(n) > 0.7, speed=np.ones(n, np.float32), frame=np.arange(n),
+        answers=[""] * n)
+
+
+def test_planning_fit_takes_its_fixed_steps_and_is_deterministic():
+    """BridgeFitOptions.steps fixes the step count (epochs then do not matter), and the same
+    options and seed give the same heads: the default recipe's figures do not move with
+    the host's speed."""
+    from dataclasses import replace
+    from edge.config import TINY
+    from edge.model.build import build_model
+    from training.bridge import BridgeFitOptions, fit_bridge
+
+    def fitted(opts):
+        model, _ = build_model(TINY)
+        steps = fit_bridge(model, [_fake_drive(TINY)], opts)
+        return len(steps), model.waypoints_predictor[0].weight.detach().clone()
+
+    opts = BridgeFitOptions(epochs=100.0, steps=7)
+    n, w = fitted(opts)
+    assert n == 7
+    torch.testing.assert_close(fitted(opts)[1], w, rtol=0, atol=0)
+    assert fitted(replace(opts, steps=None, epochs=2.0))[0] == 2 * 1     # one episode
+    assert not torch.allclose(fitted(replace(opts, steps=8))[1], w)

@@ -25,6 +25,7 @@ from training.features import DriveSamples
 @dataclass(frozen=True)
 class BridgeFitOptions:
     epochs: float = 12.0            # passes over the episodes
+    steps: int | None = None        # optimizer steps (one episode each); None: from epochs
     lr: float = 3e-3               # 1e-3 was slower to fit in a 4-minute budget
     weight_decay: float = 0.05     # 0.5: held-out ADE 1.84 m against 1.66 (one run each)
     warmup: int = 10                # steps
@@ -113,8 +114,8 @@ def fit_bridge(model: DSDrive, drives: list[DriveSamples], opts: BridgeFitOption
         p.requires_grad_(True)
     mean, std = _norm(model, drives, eps)
     optim = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
-    sched = Schedule(optim, max(1, int(opts.epochs * len(eps))), opts.warmup,
-                     opts.time_budget_s, probe=5)
+    total = opts.steps if opts.steps is not None else max(1, int(opts.epochs * len(eps)))
+    sched = Schedule(optim, total, opts.warmup, opts.time_budget_s, probe=5)
     history, stop = [], False
     model.train()
     while not stop:
