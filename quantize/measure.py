@@ -13,16 +13,21 @@ Q4_1's per-block offsets and turn them into one bias per block. The int4 mix (pe
 is the number to expect from weights that were never 4-bit.
 
 A variant may also be a precision spec with '+' for ',' ("int8+encoder=fp32": the int8 mix
-with an fp32 encoder), which tells which stage an accuracy figure comes from; `--weights`
-takes quantize's PART=SOURCE items (the trained heads: lmdrive=FILE).
+with an fp32 encoder), which tells which stage an accuracy figure comes from. An item
+STAGE~REGEX keeps the weights that REGEX names (fullmatch, quantize.export's names) fp32 in
+that stage's recipe ("int8+backbone~.*down_proj.*": the int8 mix, the backbone's down
+projections fp32), which tells which layers an error comes from. `--weights` takes
+quantize's PART=SOURCE items (the trained heads: lmdrive=FILE).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +37,8 @@ from edge.contract import STAGES, Precision
 from quantize.pipeline import (Data, QuantizeOptions, Reference, build, evaluate, export,
                                fold_fuse, read_data, reference_results, stage_bytes,
                                token_tables)
-from quantize.precision import (MIXES, RECIPES, QuantContext, Recipe, parse_precision,
-                                quantize_stage)
+from quantize.precision import (MIXES, RECIPES, PrecisionError, QuantContext, Recipe,
+                                parse_precision, quantize_stage, recipe_for)
 
 Variant = dict[str, tuple[Precision, Recipe | None]]     # stage -> (precision, recipe or None
                                                           # for the table's)
@@ -61,11 +66,29 @@ DEFAULT_VARIANTS = ("fp32", "int8", "int4", "int4-aligned")
 
 
 def variant(name: str) -> Variant:
-    """A named variant, or a precision spec with '+' for ',' (PrecisionError if neither)."""
+    """A named variant, or a precision spec with '+' for ',' and STAGE~REGEX items
+    (PrecisionError if neither)."""
     named = variants()
     if name in named:
         return named[name]
-    return {s: (p, None) for s, p in parse_precision(name.replace("+", ",")).items()}
+    items = name.split("+")
+    keeps = [i.partition("~") for i in items if "~" in i]
+    spec = ",".join(i for i in items if "~" not in i)
+    var = {s: (p, None) for s, p in parse_precision(spec).items()}
+    for stage, _, regex in keeps:
+        if stage not in var:
+            raise PrecisionError(f"bad item {stage}~{regex!r}: STAGE one of {', '.join(STAGES)}")
+        try:
+            re.compile(regex)
+        except re.error as e:
+            raise PrecisionError(f"bad regex in {stage}~{regex!r}: {e}") from None
+        prec, recipe = var[stage]
+        recipe = recipe or recipe_for(stage, prec)
+        if not recipe.passes:
+            raise PrecisionError(f"{stage}~{regex!r}: {stage} is {prec} here, nothing to keep")
+        var[stage] = (prec, Recipe(tuple(replace(p, exclude=(*p.exclude, regex))
+                                         for p in recipe.passes)))
+    return var
 
 
 def time_stage(stage: str, path: Path, feeds: dict[str, np.ndarray], threads: int,
@@ -198,7 +221,6 @@ def weights_of(cfg, items: list[str]):
     """--weights items on top of the preset's default weights (None: the default)."""
     if not items:
         return None
-    from dataclasses import replace
     from edge.model.build import WeightSources, default_weights
     given = WeightSources.parse(items)
     base = default_weights(cfg)

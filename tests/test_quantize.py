@@ -1,6 +1,8 @@
 """Quantized stages (tiny) stay within the stated tolerances; settings are recorded."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import onnx
 import pytest
@@ -181,6 +183,16 @@ def test_measure_variants_take_precision_specs_and_weights():
     assert variant("int4") == variant("int4")
     with pytest.raises(PrecisionError):
         variant("int8+wheels=fp32")
+    # STAGE~REGEX: that stage's recipe with those weights left fp32, in every pass
+    kept = variant("int8+backbone~.*down_proj.*")
+    assert kept["backbone"][0] == "int8" and kept["encoder"] == variant("int8")["encoder"]
+    assert [p.exclude for p in kept["backbone"][1].passes] == [(".*down_proj.*",)]
+    int4 = variant("int4+backbone~x")["backbone"][1]
+    assert [p.exclude[-1] for p in int4.passes] == ["x", "x"]
+    for bad, why in (("int8+wheels~x", "STAGE one of"), ("int8+backbone~(", "bad regex"),
+                     ("int8+backbone=fp32+backbone~x", "nothing to keep")):
+        with pytest.raises(PrecisionError, match=re.escape(why)):
+            variant(bad)
     w = weights_of(get_preset("smol"), ["lmdrive=heads.safetensors"])
     assert (w.backbone, w.lmdrive) == ("smollm2", "heads.safetensors")
     assert weights_of(get_preset("smol"), []) is None
