@@ -33,7 +33,7 @@ from training.train import CHECKPOINT_FORMAT, TrainOptions, TrainResult, is_ours
 RECIPES: dict[str, TrainOptions] = {
     "smol": TrainOptions(preset="smol", sources=["synthetic:2-9"],
                          holdout=["synthetic:1000-1001"], frames=200, answers=8, threads=2,
-                         fit=FitOptions(steps=160, batch=16, time_budget_s=None),
+                         fit=FitOptions(steps=160, batch=16),
                          bridge=BridgeFitOptions(steps=480)),
 }
 
