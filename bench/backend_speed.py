@@ -54,7 +54,8 @@ def main(argv=None) -> int:
                             else np.zeros([d for d in t.shape], np.int64))
                    for t in spec.inputs}
         if name == "encoder":
-            example["num_points"][:] = 100
+            example["lidar_cells"][:] = -1
+            example["lidar_cells"][0, :100] = np.arange(100)      # 100 points in the first cells
         feeds = timing_feeds(spec, example)
         t = STEP_T.get(name, 0)
         sess = cpu_session(a.workdir / "quantized" / spec.file, a.threads,

@@ -32,7 +32,7 @@ PLACES = ("encoder queries [6x256]", "encoder BEV mean [256]", "Q-Former out [4x
 def encode(model, tok, cfg, f) -> tuple[torch.Tensor, torch.Tensor]:
     """One frame through the frozen encoder -> (visual tokens [1, 106, 256], Q-Former output
     [1, 4, 768])."""
-    s = {k: torch.from_numpy(v) for k, v in preprocess(f, np.random.default_rng(0)).items()}
+    s = {k: torch.from_numpy(v) for k, v in preprocess(f, np.random.default_rng(0), cfg.vision).items()}
     ids, mask = pad_instruction(tok.encode(f.instruction), cfg.history.max_instruction_tokens)
     vis = model.visual_encoder(*(s[k] for k in SENSOR_INPUTS))
     q = model.Qformer(model.query_tokens, model.ln_vision(vis), torch.from_numpy(ids),

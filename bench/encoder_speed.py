@@ -34,13 +34,13 @@ import numpy as np
 import psutil
 import torch
 
-from edge.config import get_preset
+from edge.config import VisionConfig, get_preset
+from edge.model.dsdrive import SENSOR_INPUTS as SENSORS
 from edge.model.vision import VisionEncoder
 from edge.sensors import preprocess
 from edge.sources import SyntheticSource
 from ort_profile import profile
 
-SENSORS = ("front", "left", "right", "rear", "focus", "lidar", "num_points", "speed")
 
 
 # ----------------------------------------------------------------------------- models
@@ -250,7 +250,8 @@ def session(path: Path, v: OrtVariant, threads: int, profile_prefix: str | None 
 
 def frames(n: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
     src, rng = iter(SyntheticSource(seed=seed)), np.random.default_rng(seed)
-    return [preprocess(next(src), rng) for _ in range(n)]
+    vision = VisionConfig()                 # the LMDrive-sized encoder this bench times
+    return [preprocess(next(src), rng, vision) for _ in range(n)]
 
 
 def main() -> None:

@@ -25,10 +25,13 @@ import time
 import numpy as np
 
 from edge import sensors
+from edge.config import VisionConfig
 from edge.imageops import resize_crop_reference
 from edge.sensors import (VIEWS, Preprocessor, alloc_inputs, preprocess, preprocess_image,
                           preprocess_lidar, preprocess_lidar_reference, preprocess_reference)
 from edge.sources import SyntheticSource
+
+VISION = VisionConfig()          # the grid the LiDAR cells are computed for
 
 
 _CPU: list[float] = []          # process CPU ms of each _ms call, in call order
@@ -56,7 +59,7 @@ def run(frames: int, warmup: int, seed: int):
     cpu: dict[str, dict[str, list[float]]] = {"old": {}, "new": {}}
     diff: dict[str, float] = {}
     bufs = alloc_inputs()
-    one, two = Preprocessor(threads=1), Preprocessor(threads=2)
+    one, two = Preprocessor(VISION, threads=1), Preprocessor(VISION, threads=2)
     for i in range(warmup + frames):
         f = src.next_frame()
         row: dict[str, dict[str, float]] = {"old": {}, "new": {}}
@@ -77,11 +80,11 @@ def run(frames: int, warmup: int, seed: int):
         row["new"]["lidar"], (new, _) = _ms(preprocess_lidar, f.lidar, np.random.default_rng(i))
         crow["new"]["lidar"] = _CPU[-1]
         diff["lidar"] = max(diff.get("lidar", 0.0), float(np.abs(new - old).max()))
-        row["old"]["preprocess"], old = _ms(preprocess_reference, f, np.random.default_rng(i))
+        row["old"]["preprocess"], old = _ms(preprocess_reference, f, np.random.default_rng(i), VISION)
         crow["old"]["preprocess"] = _CPU[-1]
-        row["new"]["preprocess"], new = _ms(preprocess, f, np.random.default_rng(i))
+        row["new"]["preprocess"], new = _ms(preprocess, f, np.random.default_rng(i), VISION)
         crow["new"]["preprocess"] = _CPU[-1]
-        row["new"]["preprocess out="], _ = _ms(preprocess, f, np.random.default_rng(i), bufs)
+        row["new"]["preprocess out="], _ = _ms(preprocess, f, np.random.default_rng(i), VISION, bufs)
         crow["new"]["preprocess out="] = _CPU[-1]
         row["new"]["Preprocessor(1)"], _ = _ms(one, f, np.random.default_rng(i))
         crow["new"]["Preprocessor(1)"] = _CPU[-1]

@@ -140,7 +140,7 @@ def stage_specs(cfg: ModelConfig) -> dict[str, StageSpec]:
         "encoder",
         inputs=(_f32("front", 1, 3, FRONT_SIZE, FRONT_SIZE), _f32("left", *side),
                 _f32("right", *side), _f32("rear", *side), _f32("focus", *side),
-                _f32("lidar", 1, MAX_POINTS, POINT_FEATURES), _i64("num_points", 1),
+                _f32("lidar", 1, MAX_POINTS, POINT_FEATURES), _i64("lidar_cells", 1, MAX_POINTS),
                 _f32("speed", 1, 1), _i64("instruction_ids", 1, n_instr),
                 _i64("instruction_mask", 1, n_instr)),
         outputs=(_f32("frame_tokens", 1, TOKENS_PER_FRAME, d),),

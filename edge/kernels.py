@@ -165,3 +165,23 @@ def lidar_fill(points, keep, order, out):
     for i in range(n, out.shape[0]):
         for c in range(4):
             out[i, c] = zero
+
+
+@nb.njit(cache=True, nogil=True)
+def lidar_cells(lidar, n, x_min, x_max, y_min, y_max, ppm, grid, out):
+    """The pillar cell of each preprocessed point, row-major in the G x G canvas, as the
+    reference's PointPillarNet.pillar_cells computes it in float32: valid when i < n and
+    x_min <= x < x_max and y_min <= y < y_max, then ix = floor(clamp((x - x_min) * ppm,
+    0, G - 1)), iy likewise, cell = (G - 1 - ix) * G + iy; -1 for the rest. lidar f32
+    [M, 4] (rotated), out int64 [M]. All float arithmetic here is float32 like the
+    reference's; the graphs get integer cells, so no backend's float precision (bf16,
+    fp16) can move a point to a cell that does not exist."""
+    top = np.float32(grid - 1)
+    for i in range(out.shape[0]):
+        x, y = lidar[i, 0], lidar[i, 1]
+        if i < n and x >= x_min and x < x_max and y >= y_min and y < y_max:
+            fx = min(max((x - x_min) * ppm, np.float32(0.0)), top)
+            fy = min(max((y - y_min) * ppm, np.float32(0.0)), top)
+            out[i] = (grid - 1 - np.int64(np.floor(fx))) * grid + np.int64(np.floor(fy))
+        else:
+            out[i] = -1

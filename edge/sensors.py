@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from edge import kernels
-from edge.config import FRONT_SIZE, MAX_POINTS, POINT_FEATURES, SIDE_SIZE
+from edge.config import FRONT_SIZE, MAX_POINTS, POINT_FEATURES, SIDE_SIZE, VisionConfig
 from edge.imageops import resize_crop_normalise, resize_crop_reference, resize_plan
 
 if TYPE_CHECKING:
@@ -191,34 +191,57 @@ def preprocess_lidar(points: np.ndarray, rng: np.random.Generator,
     return out, len(order)
 
 
+def lidar_cells(lidar: np.ndarray, num_points: int, vision: VisionConfig,
+                out: np.ndarray | None = None) -> np.ndarray:
+    """Preprocessed points f32 [M, 4] (the first num_points real) -> each point's pillar
+    cell in the vision encoder's G x G canvas, int64 [M], -1 for padding and for points
+    outside the grid (kernels.lidar_cells). Written into out if given."""
+    if out is None:
+        out = np.empty(lidar.shape[0], np.int64)
+    (x0, x1), (y0, y1) = vision.x_range, vision.y_range
+    kernels.lidar_cells(lidar, num_points, np.float32(x0), np.float32(x1), np.float32(y0),
+                        np.float32(y1), np.float32(vision.pixels_per_metre),
+                        vision.grid_size, out)
+    return out
+
+
 def alloc_inputs() -> dict[str, np.ndarray]:
     """Output buffers for preprocess(..., out=): the encoder stage inputs, batch 1."""
     out = {view: np.empty((1, 3, crop, crop), np.float32)
            for view, (_, _, crop, _) in VIEWS.items()}
     out["lidar"] = np.empty((1, MAX_POINTS, POINT_FEATURES), np.float32)
-    out["num_points"] = np.empty(1, np.int64)
+    out["lidar_cells"] = np.empty((1, MAX_POINTS), np.int64)
     out["speed"] = np.empty((1, 1), np.float32)
     return out
 
 
-def preprocess(frame: Frame, rng: np.random.Generator,
+def _fill_lidar(frame: Frame, rng: np.random.Generator, vision: VisionConfig,
+                out: dict[str, np.ndarray]) -> int:
+    """out's lidar and lidar_cells from the frame's points; returns num_points."""
+    _, n = preprocess_lidar(frame.lidar, rng, out["lidar"][0])
+    lidar_cells(out["lidar"][0], n, vision, out["lidar_cells"][0])
+    return n
+
+
+def preprocess(frame: Frame, rng: np.random.Generator, vision: VisionConfig,
                out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Frame -> encoder stage inputs (all but the instruction ones), batch 1:
 
     front f32 [1,3,224,224]; left, right, rear, focus f32 [1,3,128,128];
-    lidar f32 [1,40000,4]; num_points int64 [1]; speed f32 [1,1].
+    lidar f32 [1,40000,4]; lidar_cells int64 [1,40000] (the pillar cell of each point in
+    `vision`'s grid, -1 for none); speed f32 [1,1].
     rng drives the LiDAR shuffle (the only randomness). Raises FrameError on a bad frame
     (validate() without the timestamp order check). One thread; see Preprocessor for two.
 
     out: buffers from alloc_inputs() to fill and return (the next call overwrites them);
-    None allocates new arrays (about 1 MB, which callers may keep).
+    None allocates new arrays (about 1.3 MB, which callers may keep).
     """
     validate(frame)
     if out is None:
         out = alloc_inputs()
     for view, (cam, _, _, _) in VIEWS.items():
         preprocess_image(getattr(frame, cam), view, out[view])
-    _, out["num_points"][0] = preprocess_lidar(frame.lidar, rng, out["lidar"][0])
+    _fill_lidar(frame, rng, vision, out)
     out["speed"][0, 0] = frame.speed
     return out
 
@@ -237,10 +260,10 @@ class Preprocessor:
     # (~0.75 ms against ~5 ms of views, process CPU on this host), so it takes fewer rows.
     WORKER_SHARE = 0.57
 
-    def __init__(self, threads: int = 1):
+    def __init__(self, vision: VisionConfig, threads: int = 1):
         if threads not in (1, 2):
             raise ValueError(f"threads must be 1 or 2, got {threads}")
-        self.threads = threads
+        self.threads, self.vision = threads, vision
         self.out = alloc_inputs()
         # (camera, plan, output planes [3, S, S]) for each view
         shares = (self.WORKER_SHARE, 1.0 - self.WORKER_SHARE) if threads == 2 else (1.0,)
@@ -260,7 +283,7 @@ class Preprocessor:
         else:
             upper = self._pool.submit(self._images, frame, 0)
             self._images(frame, 1)
-        _, out["num_points"][0] = preprocess_lidar(frame.lidar, rng, out["lidar"][0])
+        _fill_lidar(frame, rng, self.vision, out)
         out["speed"][0, 0] = frame.speed
         if self._pool is not None:
             upper.result()
@@ -304,13 +327,25 @@ def preprocess_lidar_reference(points: np.ndarray, rng: np.random.Generator) -> 
     return out, num_points
 
 
-def preprocess_reference(frame: Frame, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def lidar_cells_reference(lidar: np.ndarray, num_points: int, vision: VisionConfig) -> np.ndarray:
+    """lidar_cells through numpy (float32 arithmetic, as the kernel and the model)."""
+    (x0, x1), (y0, y1) = (np.float32(v) for v in vision.x_range), (np.float32(v) for v in vision.y_range)
+    ppm, g = np.float32(vision.pixels_per_metre), vision.grid_size
+    x, y = lidar[:, 0], lidar[:, 1]
+    valid = (np.arange(len(lidar)) < num_points) & (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+    ix = np.floor(np.clip((x - x0) * ppm, np.float32(0), np.float32(g - 1))).astype(np.int64)
+    iy = np.floor(np.clip((y - y0) * ppm, np.float32(0), np.float32(g - 1))).astype(np.int64)
+    return np.where(valid, (g - 1 - ix) * g + iy, -1)
+
+
+def preprocess_reference(frame: Frame, rng: np.random.Generator,
+                         vision: VisionConfig) -> dict[str, np.ndarray]:
     """preprocess() through the numpy reference (same keys, shapes, dtypes)."""
     validate(frame)
     out = {view: preprocess_image_reference(getattr(frame, cam), view)
            for view, (cam, _, _, _) in VIEWS.items()}
     lidar, n = preprocess_lidar_reference(frame.lidar, rng)
     out["lidar"] = lidar[None]
-    out["num_points"] = np.array([n], np.int64)
+    out["lidar_cells"] = lidar_cells_reference(lidar, n, vision)[None]
     out["speed"] = np.array([[frame.speed]], np.float32)
     return out

@@ -141,7 +141,7 @@ def eval_data(cfg: ModelConfig, tokenizer, episodes: int = 6, frames: int = 8,
         for _ in range(frames):
             for _ in range(tick_gap - 1):
                 source.next_frame()
-            sensors.append(preprocess(source.next_frame(), rng))
+            sensors.append(preprocess(source.next_frame(), rng, cfg.vision))
         out.append(Episode(text, ids, mask, sensors))
     return EvalData(out, tokenizer.encode(PERPLEXITY_TEXT), tokenizer.bos_id, seed, tokenizer)
 

@@ -35,10 +35,10 @@ class EncoderStage(nn.Module):
         super().__init__()
         self.model, self.project = model, project
 
-    def forward(self, front, left, right, rear, focus, lidar, num_points, speed,
+    def forward(self, front, left, right, rear, focus, lidar, lidar_cells, speed,
                 instruction_ids, instruction_mask):
         sensors = dict(zip(SENSOR_INPUTS, (front, left, right, rear, focus, lidar,
-                                           num_points, speed)))
+                                           lidar_cells, speed)))
         encode = self.model.encode_frame if self.project else self.model.bridge_input
         return encode(sensors, instruction_ids, instruction_mask)
 

@@ -86,7 +86,7 @@ class Planner:
         self.stages, self.cfg, self.tok, self.embeddings, self.clock = (
             stages, cfg, tokenizer, embeddings, clock)
         # edge.sensors.Preprocessor (one thread unless told), or what a test passes
-        self.preprocess = preprocess or Preprocessor(threads=1)
+        self.preprocess = preprocess or Preprocessor(cfg.vision, threads=1)
         self.hcfg = history or cfg.history
         self.cache = KVCache(cache_shape(cfg, "backbone"))         # (L, 1, KVH, S, hd)
         self.max_t = max_call_tokens(cfg, "backbone")              # a prefill chunk, tokens

@@ -102,11 +102,11 @@ class Observers:
             self._note = f"observer {name} failed at tick {rec.tick}: {msg}"
 
 
-def _preprocessor(profile) -> Preprocessor:
+def _preprocessor(profile, cfg) -> Preprocessor:
     """Two threads when the profile runs two intra-op threads and the host has two cores
     (5.5 -> 3.1 ms a frame, 2-core host)."""
     two = profile.runtime.intra_op_threads >= 2 and (os.cpu_count() or 1) >= 2
-    return Preprocessor(threads=2 if two else 1)
+    return Preprocessor(cfg.vision, threads=2 if two else 1)
 
 
 class Loop:
@@ -133,7 +133,7 @@ class Loop:
         self.memory = RssTracker(o.rss)
         self._own_preprocess = o.preprocess is None
         self.planner = Planner(stages, cfg, tokenizer, embeddings, history=o.history,
-                               clock=o.clock, preprocess=o.preprocess or _preprocessor(profile))
+                               clock=o.clock, preprocess=o.preprocess or _preprocessor(profile, cfg))
         self.reasoner = Reasoner(stages, cfg, tokenizer, embeddings)
         self.intake = FrameIntake(source, o.clock, self.summary, deadline_ms=self.deadline_ms,
                                   feed=o.frame_feed, restart=self.planner.invalidate,

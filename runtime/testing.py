@@ -179,7 +179,7 @@ class FakeStages:
         self._spend("encode")
         feats = np.array([inputs[k].mean() for k in ("front", "left", "right", "rear", "focus",
                                                      "lidar")]
-                         + [inputs["num_points"][0] / 40000.0, inputs["speed"].reshape(-1)[0],
+                         + [float((inputs["lidar_cells"] >= 0).mean()), inputs["speed"].reshape(-1)[0],
                             float((inputs["instruction_ids"] * inputs["instruction_mask"]).sum() % 97) / 97,
                             float(inputs["instruction_mask"].sum()) / 64], np.float32)
         return np.tanh(feats @ self.w_enc).reshape(TOKENS_PER_FRAME, -1)

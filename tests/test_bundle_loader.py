@@ -119,7 +119,7 @@ def golden_for(graphs, cfg=CFG, seed=1):
         feeds = {}
         for s in spec.inputs:
             shape = [t if isinstance(x, str) else x for x in s.shape]
-            feeds[s.name] = (np.array([5], np.int64) if s.name in ("past_len", "num_points")
+            feeds[s.name] = (np.array([5], np.int64) if s.name == "past_len"
                              else np.zeros(shape, np.int64) if s.dtype == "int64"
                              else rng.standard_normal(shape).astype(np.float32))
         sess = ort.InferenceSession(graphs[name].SerializeToString(), providers=["CPUExecutionProvider"])

@@ -16,9 +16,11 @@ import time
 import numpy as np
 import pytest
 
-from edge.config import MAX_POINTS
+from edge.config import MAX_POINTS, VisionConfig
 from edge.control import SAFE_STOP
-from edge.sensors import EGO_HALF_SIZE, MAX_RAW_POINTS, MAX_TEXT_CHARS, preprocess
+from edge.sensors import EGO_HALF_SIZE, MAX_RAW_POINTS, MAX_TEXT_CHARS, preprocess, preprocess_lidar
+
+VISION = VisionConfig()
 from runtime.intake import RESET_TIMELINE
 from runtime.testing import FakeStages
 from tests.hardening_helpers import assert_every_tick_controls, drive, hloop
@@ -118,7 +120,7 @@ def _capturing():
     seen = {}
 
     def pre(fr, rng):
-        out = preprocess(fr, rng)
+        out = preprocess(fr, rng, VISION)
         seen[round(float(fr.timestamp), 3)] = out
         return out
     return pre, seen
@@ -146,7 +148,7 @@ def test_lidar_nan_inf_points_are_zeroed_and_the_tick_plans(tmp_path):
     x, y = pts[:, 0], pts[:, 1]
     h = EGO_HALF_SIZE
     kept = ~((x > -h) & (x < h) & (y > -h) & (y < h))      # NaN compares False: kept
-    n = int(ins["num_points"][0])
+    n = preprocess_lidar(pts, np.random.default_rng(0))[1]
     assert n == int(kept.sum()) and n >= 196              # non-finite points kept, as zeros
     assert np.isfinite(ins["lidar"]).all()
     intensity = pts[kept, 3]
@@ -156,19 +158,20 @@ def test_lidar_nan_inf_points_are_zeroed_and_the_tick_plans(tmp_path):
 
 def test_empty_lidar_sweep_plans(tmp_path):
     ins = _plan_with(np.zeros((0, 4), np.float32), tmp_path)
-    assert ins["num_points"][0] == 0 and not ins["lidar"].any()
+    assert (ins["lidar_cells"] == -1).all() and not ins["lidar"].any()
 
 
 def test_more_than_40000_points_are_cut_and_the_tick_plans(tmp_path):
     pts = (np.random.default_rng(3).uniform(5, 50, (45_000, 4))).astype(np.float32)
     ins = _plan_with(pts, tmp_path)
-    assert ins["num_points"][0] == MAX_POINTS and ins["lidar"].shape == (1, MAX_POINTS, 4)
+    assert ins["lidar"].shape == (1, MAX_POINTS, 4)
+    assert (ins["lidar"][0] != 0).any(1).sum() == MAX_POINTS           # every row a real point
 
 
 def test_max_raw_points_exactly_is_accepted(tmp_path):
     pts = np.full((MAX_RAW_POINTS, 4), 9.0, np.float32)
     ins = _plan_with(pts, tmp_path)
-    assert ins["num_points"][0] == MAX_POINTS
+    assert (ins["lidar"][0] != 0).any(1).sum() == MAX_POINTS
 
 
 def test_slightly_negative_speed_is_sensor_noise_and_plans(tmp_path):

@@ -53,13 +53,14 @@ def cheap_preprocess(fr: Frame, rng) -> dict:
     if not buf:
         buf.update({v: np.zeros((1, 3, s, s), np.float32) for v, _, s in VIEWS},
                    lidar=np.zeros((1, 40000, 4), np.float32),
-                   num_points=np.zeros(1, np.int64), speed=np.zeros((1, 1), np.float32))
+                   lidar_cells=np.full((1, 40000), -1, np.int64), speed=np.zeros((1, 1), np.float32))
     pts = fr.lidar[rng.permutation(len(fr.lidar))][:, :4]
     buf["lidar"].fill(0.0)
     buf["lidar"][0, :len(pts)] = pts
     for v, cam, _ in VIEWS:
         buf[v].fill(getattr(fr, cam)[0, 0, 0] / 255.0)
-    buf["num_points"][0] = len(pts)
+    buf["lidar_cells"].fill(-1)
+    buf["lidar_cells"][0, :len(pts)] = np.arange(len(pts)) % 100        # cheap: any valid cell
     buf["speed"][0, 0] = fr.speed
     return dict(buf)
 

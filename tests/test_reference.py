@@ -13,11 +13,13 @@ from edge.config import TINY, TOKENS_PER_FRAME, VISUAL_TOKENS
 from edge.model.dsdrive import ReferenceAgent, pad_instruction
 from edge.sensors import preprocess
 
+VISION = TINY.vision
+
 NO_END_RESET = dataclasses.replace(TINY.history, end_threshold=1.1)   # untrained end head
 
 
 def _sensors(frame, seed=0):
-    return {k: torch.from_numpy(v) for k, v in preprocess(frame, np.random.default_rng(seed)).items()}
+    return {k: torch.from_numpy(v) for k, v in preprocess(frame, np.random.default_rng(seed), VISION).items()}
 
 
 def test_visual_tokens_and_frame_tokens_shapes(tiny_model, frames):
@@ -25,7 +27,7 @@ def test_visual_tokens_and_frame_tokens_shapes(tiny_model, frames):
     s = _sensors(frame)
     with torch.no_grad():
         visual = tiny_model.visual_encoder(*(s[k] for k in
-                 ("front", "left", "right", "rear", "focus", "lidar", "num_points", "speed")))
+                 ("front", "left", "right", "rear", "focus", "lidar", "lidar_cells", "speed")))
         ids, mask = pad_instruction([10, 20, 30], 64)
         tokens = tiny_model.encode_frame(s, torch.from_numpy(ids), torch.from_numpy(mask))
     assert visual.shape == (1, VISUAL_TOKENS, TINY.vision.d_model)
@@ -102,7 +104,7 @@ def test_smol_one_frame(tokenizer):
     s = _sensors(frame)
     with torch.no_grad():
         visual = model.visual_encoder(*(s[k] for k in
-                 ("front", "left", "right", "rear", "focus", "lidar", "num_points", "speed")))
+                 ("front", "left", "right", "rear", "focus", "lidar", "lidar_cells", "speed")))
     assert visual.shape == (1, 106, 256)
     r = ReferenceAgent(model, tokenizer).step(frame)
     assert r.waypoints.shape == (5, 2) and 0.0 <= r.p_end <= 1.0

@@ -8,12 +8,14 @@ import time
 import numpy as np
 import pytest
 
-from edge.config import FRONT_SIZE, MAX_POINTS, SIDE_SIZE
+from edge.config import FRONT_SIZE, MAX_POINTS, SIDE_SIZE, VisionConfig
 from edge.imageops import center_crop_offset, resize_crop, resize_crop_reference
 from edge.sensors import (IMAGENET_MEAN, IMAGENET_STD, MAX_RAW_POINTS, Frame, FrameError,
                           Preprocessor, alloc_inputs, preprocess, preprocess_lidar,
                           preprocess_lidar_reference, preprocess_reference, validate)
 from edge.sources import SyntheticSource
+
+VISION = VisionConfig()
 
 
 def make_frame(**over) -> Frame:
@@ -42,7 +44,7 @@ def smooth_image(h: int, w: int, seed: int = 0) -> np.ndarray:
 # ------------------------------------------------------------------------- preprocess
 
 def test_preprocess_keys_shapes_dtypes():
-    out = preprocess(make_frame(), np.random.default_rng(0))
+    out = preprocess(make_frame(), np.random.default_rng(0), VISION)
     expected = {
         "front": ((1, 3, FRONT_SIZE, FRONT_SIZE), np.float32),
         "left": ((1, 3, SIDE_SIZE, SIDE_SIZE), np.float32),
@@ -50,7 +52,7 @@ def test_preprocess_keys_shapes_dtypes():
         "rear": ((1, 3, SIDE_SIZE, SIDE_SIZE), np.float32),
         "focus": ((1, 3, SIDE_SIZE, SIDE_SIZE), np.float32),
         "lidar": ((1, MAX_POINTS, 4), np.float32),
-        "num_points": ((1,), np.int64),
+        "lidar_cells": ((1, MAX_POINTS), np.int64),
         "speed": ((1, 1), np.float32),
     }
     assert set(out) == set(expected)
@@ -65,8 +67,7 @@ def test_constant_image_normalisation():
     front = np.empty((900, 1200, 3), np.uint8)
     side = np.empty((300, 400, 3), np.uint8)
     front[:], side[:] = rgb, rgb
-    out = preprocess(make_frame(front=front, left=side, right=side, rear=side),
-                     np.random.default_rng(0))
+    out = preprocess(make_frame(front=front, left=side, right=side, rear=side), np.random.default_rng(0), VISION)
     want = [(v / 255 - m) / s for v, m, s in zip(rgb, IMAGENET_MEAN, IMAGENET_STD)]
     for view in ("front", "left", "right", "rear", "focus"):
         for c in range(3):
@@ -130,7 +131,7 @@ def test_front_view_equals_lmdrive_transform_with_pillow():
     img = smooth_image(900, 1200, seed=1)
     ref = np.asarray(Image.fromarray(img).resize((341, 256)), np.float32)[16:240, 58:282]
     ref = ((ref / 255.0 - np.array(IMAGENET_MEAN)) / np.array(IMAGENET_STD)).transpose(2, 0, 1)
-    got = preprocess(make_frame(front=img), np.random.default_rng(0))["front"][0]
+    got = preprocess(make_frame(front=img), np.random.default_rng(0), VISION)["front"][0]
     assert np.abs(got - ref).max() <= 1 / (255 * min(IMAGENET_STD)) + 1e-5
 
 
@@ -176,8 +177,8 @@ def test_preprocess_matches_numpy_reference():
     Pillow's integer arithmetic), on at most 0.1% of the values, mean |diff| <= 2e-5;
     everything else identical."""
     for i, frame in enumerate(_reference_frames()):
-        got = preprocess(frame, np.random.default_rng(i))
-        ref = preprocess_reference(frame, np.random.default_rng(i))
+        got = preprocess(frame, np.random.default_rng(i), VISION)
+        ref = preprocess_reference(frame, np.random.default_rng(i), VISION)
         assert set(got) == set(ref)
         for k in ("front", "left", "right", "rear", "focus"):
             assert got[k].shape == ref[k].shape and got[k].dtype == ref[k].dtype, k
@@ -185,7 +186,7 @@ def test_preprocess_matches_numpy_reference():
             assert (diff <= _LEVEL + 1e-6).all(), (i, k, float(diff.max()))
             assert (diff > 0).mean() <= 1e-3, (i, k)
             assert diff.mean() <= 2e-5, (i, k)
-        for k in ("lidar", "num_points", "speed"):
+        for k in ("lidar", "lidar_cells", "speed"):
             np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
             assert got[k].dtype == ref[k].dtype, k
 
@@ -205,10 +206,10 @@ def test_lidar_matches_numpy_reference(dtype):
 
 def test_preprocessor_buffers_and_two_threads_match_preprocess():
     frames = _reference_frames()[:3]
-    one, two = Preprocessor(threads=1), Preprocessor(threads=2)
+    one, two = Preprocessor(VISION, threads=1), Preprocessor(VISION, threads=2)
     try:
         for i, frame in enumerate(frames):
-            want = preprocess(frame, np.random.default_rng(i))
+            want = preprocess(frame, np.random.default_rng(i), VISION)
             for p in (one, two):
                 got = p(frame, np.random.default_rng(i))
                 assert got is p.out                                   # its own buffers
@@ -217,9 +218,9 @@ def test_preprocessor_buffers_and_two_threads_match_preprocess():
     finally:
         two.close()
     bufs = alloc_inputs()
-    assert preprocess(frames[0], np.random.default_rng(0), bufs) is bufs
+    assert preprocess(frames[0], np.random.default_rng(0), VISION, bufs) is bufs
     with pytest.raises(ValueError, match="threads must be 1 or 2"):
-        Preprocessor(threads=3)
+        Preprocessor(VISION, threads=3)
 
 
 # ------------------------------------------------------------------------------ lidar
@@ -273,8 +274,8 @@ def test_lidar_pad_and_cut():
 def test_lidar_empty_sweep():
     lidar, n = preprocess_lidar(np.zeros((0, 4), np.float32), np.random.default_rng(0))
     assert n == 0 and not lidar.any()
-    out = preprocess(make_frame(lidar=np.zeros((0, 5), np.float32)), np.random.default_rng(0))
-    assert out["num_points"].tolist() == [0]
+    out = preprocess(make_frame(lidar=np.zeros((0, 5), np.float32)), np.random.default_rng(0), VISION)
+    assert (out["lidar_cells"] == -1).all()
 
 
 def test_lidar_shuffle_follows_rng():
@@ -336,7 +337,7 @@ def test_validate_accepts_good_frames():
 
 def test_preprocess_rejects_bad_frame():
     with pytest.raises(FrameError, match="left camera missing"):
-        preprocess(make_frame(left=None), np.random.default_rng(0))
+        preprocess(make_frame(left=None), np.random.default_rng(0), VISION)
 
 
 def test_modules_do_not_import_torch():
@@ -348,11 +349,11 @@ def test_modules_do_not_import_torch():
 def test_preprocess_timing():
     frame = make_frame(lidar=np.random.default_rng(0).uniform(-50, 50, (50_000, 4)).astype(np.float32))
     rng = np.random.default_rng(0)
-    preprocess(frame, rng)                                  # warm the weight caches
+    preprocess(frame, rng, VISION)                                  # warm the weight caches
     times = []
     for _ in range(10):
         t0 = time.perf_counter()
-        preprocess(frame, rng)
+        preprocess(frame, rng, VISION)
         times.append(time.perf_counter() - t0)
     print(f"\npreprocess: min {min(times) * 1e3:.1f} ms, median {np.median(times) * 1e3:.1f} ms")
     assert min(times) < 0.5                                 # generous: shared CI cores

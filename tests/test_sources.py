@@ -10,7 +10,7 @@ from itertools import islice
 import numpy as np
 import pytest
 
-from edge.sensors import Frame, preprocess, validate
+from edge.sensors import Frame, preprocess_lidar, validate
 from edge.sources import (DEFAULT_NOTICES, ReplaySource, SourceError, SyntheticSource,
                           open_source, write_replay)
 
@@ -74,8 +74,7 @@ def test_synthetic_lidar_has_ego_roof_and_ground(synth):
     ego = (np.abs(pts[:, 0]) < 1.2) & (np.abs(pts[:, 1]) < 1.2)
     assert 0 < ego.sum() < 200
     assert np.median(pts[:, 2]) == pytest.approx(-2.5, abs=0.1)
-    out = preprocess(synth.frame_at(0), np.random.default_rng(0))
-    assert out["num_points"][0] == len(pts) - ego.sum()
+    assert preprocess_lidar(pts, np.random.default_rng(0))[1] == len(pts) - ego.sum()
 
 
 def test_synthetic_instructions_and_notices():

@@ -15,7 +15,7 @@ from edge.weights.vision_ckpt import load_vision_encoder
 
 CFG = TINY.vision
 D = CFG.d_model
-SENSORS = ("front", "left", "right", "rear", "focus", "lidar", "num_points", "speed")
+SENSORS = ("front", "left", "right", "rear", "focus", "lidar", "lidar_cells", "speed")
 
 
 def make_encoder(seed: int = 0, cfg=CFG) -> VisionEncoder:
@@ -57,7 +57,14 @@ def sensors(seed: int = 1, batch: int = 1, n_valid: int = 20000) -> dict[str, to
                 speed=torch.rand(batch, 1, generator=g) * 10)
 
 
+def with_cells(enc: VisionEncoder, x: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """x (num_points) + lidar_cells, as the runtime's preprocessing computes them."""
+    cells = enc.lidar_backbone.point_pillar_net.pillar_cells(x["lidar"], x["num_points"])
+    return dict(x, lidar_cells=cells)
+
+
 def run(enc: VisionEncoder, x: dict[str, torch.Tensor]) -> torch.Tensor:
+    x = with_cells(enc, x)
     with torch.no_grad():
         return enc(*(x[k] for k in SENSORS))
 
@@ -274,7 +281,7 @@ def test_pillars_match_lmdrive_algorithm(enc):
     x["num_points"][1] = 9000
     pp = enc.lidar_backbone.point_pillar_net
     with torch.no_grad():
-        ours = pp(x["lidar"], x["num_points"])
+        ours = pp(x["lidar"], pp.pillar_cells(x["lidar"], x["num_points"]))
         ref = lmdrive_pillars(pp, x["lidar"], x["num_points"])
     assert ref.abs().sum() > 0
     torch.testing.assert_close(ours, ref, atol=1e-5, rtol=1e-5)
@@ -328,6 +335,7 @@ def test_onnx_export_matches_pytorch(tmp_path, enc, base):
     import onnxruntime as ort
 
     x, ref = base
+    x = with_cells(enc, x)
     args = tuple(x[k] for k in SENSORS)
     path = tmp_path / "vision.onnx"
     exporter = export_onnx(enc, args, path)
@@ -341,9 +349,9 @@ def test_onnx_export_matches_pytorch(tmp_path, enc, base):
     out = sess.run(None, {k: x[k].numpy() for k in SENSORS})[0]
     print(f"exporter: {exporter}; max |onnx - torch| = {np.abs(out - ref.numpy()).max():.2e}")
     np.testing.assert_allclose(out, ref.numpy(), atol=1e-4, rtol=0)
-    # num_points is a real input, not a constant folded in at export
+    # lidar_cells is a real input, not a constant folded in at export
     fewer = {k: x[k].numpy() for k in SENSORS}
-    fewer["num_points"] = fewer["num_points"] - 5000
+    fewer["lidar_cells"] = with_cells(enc, dict(x, num_points=x["num_points"] - 5000))["lidar_cells"].numpy()
     np.testing.assert_allclose(sess.run(None, fewer)[0],
                                run(enc, dict(x, num_points=x["num_points"] - 5000)).numpy(),
                                atol=1e-4, rtol=0)

@@ -29,7 +29,7 @@ def tiny_stages() -> SimpleNamespace:
     tok = load_tokenizer(None, TINY)
     # the instruction text these tolerances were set on (the drive picks its own)
     frame = SyntheticSource(seed=0, instructions=DEFAULT_INSTRUCTIONS).next_frame()
-    sensors = preprocess(frame, np.random.default_rng(0))
+    sensors = preprocess(frame, np.random.default_rng(0), TINY.vision)
     ids, mask = pad_instruction(tok.encode(frame.instruction), TINY.history.max_instruction_tokens)
     feeds = example_inputs(model, sensors, ids, mask, bos_id=tok.bos_id)
     specs, modules = stage_specs(TINY), stage_modules(model)

@@ -202,7 +202,7 @@ def drive_samples(model: DSDrive, tokenizer, encode: FrameEncoder, frames: list[
         hist.finish_frame(1.0 if frame.truth is not None and frame.truth.end else 0.0)
         if index % h.stride:
             continue                    # off the stride: never in the sequence past its tick
-        out["bridge"].append(encode(preprocess(frame, rng), ids, mask).numpy())
+        out["bridge"].append(encode(preprocess(frame, rng, model.cfg.vision), ids, mask).numpy())
         out["episode"].append(len(instructions) - 1)
         notices.append(list(hist.notice_of(index) or []))
         out["waypoints"].append(waypoints[i])

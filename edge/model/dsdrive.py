@@ -20,7 +20,7 @@ from edge.model.reasoning import ReasoningHead, generate
 from edge.model.vision import VisionEncoder
 from edge.sensors import Frame, preprocess
 
-SENSOR_INPUTS = ("front", "left", "right", "rear", "focus", "lidar", "num_points", "speed")
+SENSOR_INPUTS = ("front", "left", "right", "rear", "focus", "lidar", "lidar_cells", "speed")
 
 
 def mlp_head(dim: int, out: int) -> nn.Sequential:
@@ -115,7 +115,7 @@ class ReferenceAgent:
             self.frame_tokens.clear()
             self.instr_ids = self.tok.encode(frame.instruction)[:h.max_instruction_tokens]
         ids, mask = pad_instruction(self.instr_ids, h.max_instruction_tokens)
-        sensors = {k: torch.from_numpy(v) for k, v in preprocess(frame, self.rng).items()}
+        sensors = {k: torch.from_numpy(v) for k, v in preprocess(frame, self.rng, self.cfg.vision).items()}
         self.frame_tokens[index] = self.model.encode_frame(
             sensors, torch.from_numpy(ids), torch.from_numpy(mask))[0]
         kept = self.history.kept()

@@ -2,8 +2,8 @@
 
 LMDrive (vision_encoder/timm/models/pointpillar.py) filters points with boolean indexing,
 groups them with `unique(dim=0)` and uses torch_scatter. Here every one of the N input
-points stays in the graph: a validity mask (index < num_points and inside the grid) zeroes
-the invalid ones, pillars are the cells of a fixed [B, G*G] table, means come from
+points stays in the graph: its pillar cell comes in as an integer input (-1: padding or
+outside the grid, see PointPillarNet.pillar_cells), a validity mask zeroes the invalid ones, pillars are the cells of a fixed [B, G*G] table, means come from
 scatter_add and the per-pillar max from scatter_reduce('amax') into zeros. Features are
 post-ReLU (>= 0), so a zero start equals LMDrive's max over the pillar's points and its
 zero canvas at empty cells. No nonzero, no data-dependent shape: exportable to ONNX.
@@ -50,7 +50,8 @@ class DynamicPointNet(nn.Module):
 
 
 class PointPillarNet(nn.Module):
-    """lidar [B, N, 4], num_points [B] -> pillar canvas [B, C, G, G] (G = grid cells)."""
+    """lidar [B, N, 4], cells [B, N] int64 (pillar_cells) -> pillar canvas [B, C, G, G]
+    (G = grid cells)."""
 
     def __init__(self, cfg: VisionConfig):
         super().__init__()
@@ -62,29 +63,36 @@ class PointPillarNet(nn.Module):
             raise ValueError("PointPillarNet needs a square grid (x and y spans equal)")
         self.point_net = DynamicPointNet(POINT_DECORATIONS, (cfg.pillar_features,) * 2)
 
-    def pillar_index(self, lidar: torch.Tensor, num_points: torch.Tensor):
-        """-> valid [B, N] bool, cell [B, N] int64 (row-major in the canvas), ix, iy float."""
+    def pillar_cells(self, lidar: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
+        """lidar [B, N, 4], num_points [B] -> cell [B, N] int64, row-major in the canvas,
+        -1 for a point that is padding (index >= num_points) or outside the grid. The
+        runtime computes the same cells on the host (edge.sensors.lidar_cells, float32
+        like this): the graphs get them as an integer input."""
         x, y = lidar[..., 0], lidar[..., 1]
         n = lidar.shape[1]
         valid = (torch.arange(n, device=lidar.device)[None, :] < num_points[:, None])
         valid = valid & (x >= self.min_x) & (x < self.max_x) & (y >= self.min_y) & (y < self.max_y)
-        # LMDrive: ((x, y) - (min_x, min_y)) * ppm then .long(). Invalid points (masked
-        # later; NaN included) go to cell 0; the clamp keeps the float edge x -> max_x in.
-        ix = torch.floor(torch.clamp((x - self.min_x) * self.ppm, 0, self.grid - 1))
-        iy = torch.floor(torch.clamp((y - self.min_y) * self.ppm, 0, self.grid - 1))
-        ix, iy = torch.where(valid, ix, 0.0), torch.where(valid, iy, 0.0)
-        cell = ((self.grid - 1 - ix) * self.grid + iy).to(torch.int64)
-        return valid, cell, ix, iy
+        # LMDrive: ((x, y) - (min_x, min_y)) * ppm then .long(); the clamp keeps the float
+        # edge x -> max_x in.
+        ix = torch.floor(torch.clamp((x - self.min_x) * self.ppm, 0, self.grid - 1)).long()
+        iy = torch.floor(torch.clamp((y - self.min_y) * self.ppm, 0, self.grid - 1)).long()
+        return torch.where(valid, (self.grid - 1 - ix) * self.grid + iy, -1)
 
-    def forward(self, lidar: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
+    def forward(self, lidar: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         # Channel-first [B, F, N] throughout: masks broadcast over whole N-long rows and the
         # canvas comes out [B, C, G*G] without a transpose. Point-major [B, N, F] with
         # [B, N, 1] masks is the same arithmetic, but onnxruntime walks such broadcasts in
         # 1-3 element spans and its ScatterElements(max) is ~8x slower on that layout
         # (the pillar stage took ~100 ms of a 2-core frame that way, ~20 ms now).
+        # Every index below is integer arithmetic on `cells` (no float op between the
+        # points and a scatter index: a bf16 or fp16 backend cannot break it).
         b, n, _ = lidar.shape
-        cells = self.grid * self.grid
-        valid, cell, ix, iy = self.pillar_index(lidar, num_points)            # [B, N]
+        g = self.grid
+        cells_n = g * g
+        valid = (cells >= 0) & (cells < cells_n)                              # [B, N]
+        cell = torch.where(valid, cells, 0)                                   # invalid -> 0, masked
+        ix = (g - 1 - torch.div(cell, g, rounding_mode="floor")).to(lidar.dtype)   # [B, N]
+        iy = torch.remainder(cell, g).to(lidar.dtype)
         vmask = valid.unsqueeze(1)                                            # [B, 1, N]
         pts = torch.where(vmask, lidar.transpose(1, 2)[:, :4], 0.0)           # [B, 4, N]
         xyz = pts[:, :3]
@@ -92,7 +100,7 @@ class PointPillarNet(nn.Module):
         # back to every point.
         idx = cell.unsqueeze(1)                                               # [B, 1, N]
         acc = torch.cat([xyz, valid.to(lidar.dtype).unsqueeze(1)], 1)         # [B, 4, N]
-        sums = torch.zeros(b, 4, cells, dtype=lidar.dtype, device=lidar.device)
+        sums = torch.zeros(b, 4, cells_n, dtype=lidar.dtype, device=lidar.device)
         sums = torch.gather(sums.scatter_add(2, idx.expand(b, 4, n), acc), 2,
                             idx.expand(b, 4, n))                              # [B, 4, N]
         mean = sums[:, :3] / sums[:, 3:].clamp(min=1)
@@ -102,7 +110,7 @@ class PointPillarNet(nn.Module):
         feat = self.point_net.channels_first(decorated)                       # [B, C, N] >= 0
         feat = torch.where(vmask, feat, 0.0)
         c = feat.shape[1]
-        canvas = torch.zeros(b, c, cells, dtype=feat.dtype, device=feat.device)
+        canvas = torch.zeros(b, c, cells_n, dtype=feat.dtype, device=feat.device)
         canvas = canvas.scatter_reduce(2, idx.expand(b, c, n), feat,
                                        reduce="amax", include_self=True)     # [B, C, G*G]
         return canvas.reshape(b, c, self.grid, self.grid)                    # [B, C, G, G]
@@ -164,7 +172,7 @@ class ConvBackbone(nn.Module):
 
 
 class LidarModel(nn.Module):
-    """lidar [B, N, 4], num_points [B] -> BEV [B, d_model, bev, bev] (1 m cells, 50 x 50)."""
+    """lidar [B, N, 4], cells [B, N] -> BEV [B, d_model, bev, bev] (1 m cells, 50 x 50)."""
 
     def __init__(self, cfg: VisionConfig):
         super().__init__()
@@ -174,9 +182,9 @@ class LidarModel(nn.Module):
         reduced = cfg.grid_size // 4
         self.crop = ((reduced - cfg.bev_size) // 2, (reduced + cfg.bev_size) // 2)   # 5:55
 
-    def forward(self, lidar: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
+    def forward(self, lidar: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         # reduce_size (k2, s2) then crop [a:b] == reduce_size on rows/cols [2a, 2b) of the
         # backbone output: only that window is computed (100^2 of 120^2 cells for smol).
         a, b = self.crop
-        x = self.backbone(self.point_pillar_net(lidar, num_points), (2 * a, 2 * b))
+        x = self.backbone(self.point_pillar_net(lidar, cells), (2 * a, 2 * b))
         return self.reduce_size(x)

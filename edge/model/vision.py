@@ -186,7 +186,7 @@ class VisionEncoder(nn.Module):
     """Memfuser: 5 camera views + LiDAR + speed -> 106 tokens per frame.
 
     forward(front [B,3,224,224], left, right, rear, focus [B,3,128,128], lidar [B,N,4] f32,
-    num_points [B] int64, speed [B,1] m/s) -> [B, 106, d_model]: the 10 x 10 average-pooled
+    lidar_cells [B,N] int64 (PointPillarNet.pillar_cells), speed [B,1] m/s) -> [B, 106, d_model]: the 10 x 10 average-pooled
     BEV decoder outputs (row-major), then the traffic-light query, then the 5 waypoint
     queries (LMDrive's `return_feature` output).
     """
@@ -247,14 +247,14 @@ class VisionEncoder(nn.Module):
             out += [t.flatten(2).transpose(1, 2), g.transpose(1, 2)]     # [B,h*w,C] [B,1,C]
         return torch.cat(out, 1)
 
-    def forward(self, front, left, right, rear, focus, lidar, num_points, speed):
+    def forward(self, front, left, right, rear, focus, lidar, lidar_cells, speed):
         b = front.shape[0]
         # Memory order as LMDrive: front, left, right, focus, rear; each h*w tokens + global.
         memory = torch.cat([self.view_tokens(front, (0,)),
                             self.view_tokens(torch.cat([left, right, focus, rear]), (1, 2, 3, 4))],
                            1)                                             # [B, 118, C]
         memory = self.encoder(memory)
-        bev = self.lidar_backbone(lidar, num_points)                      # [B, C, 50, 50]
+        bev = self.lidar_backbone(lidar, lidar_cells)                     # [B, C, 50, 50]
         s = bev.shape[-1]
         bev_pos = (self.pos_bev if self.pos_bev.shape[1] == s * s else             # [1,2500,C]
                    self.position_encoding(s, s, bev.device).flatten(2).transpose(1, 2))
