@@ -189,7 +189,8 @@ def _profile_loop(args, p, loop, collector, costs, log, held=(None, None)) -> in
     if observer is not None and observer.error is not None:
         failed.append(f"--trace {args.trace}: write failed ({observer.error.strerror or observer.error})")
     allowance, profile = _after_probe(held, p.profile, failed)
-    report = build_report(profile, p.bundle, collector, costs, start, p.stages.backends)
+    report = build_report(profile, p.bundle, collector, costs, start, p.stages.backends,
+                          p.stages.openvino_precision)
     report["allowance"] = None if allowance is None else allowance.to_dict()
     print(markdown(report))
     if allowance is not None:

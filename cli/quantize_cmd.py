@@ -82,15 +82,28 @@ def _out_dir(args, preset: str) -> Path:
 
 
 class Progress:
-    """Step lines with their times; transient status inside a step on a TTY."""
+    """Step lines with their times; transient status inside a step on a TTY; warnings
+    (kind "warn") as their own lines on err, even with quiet."""
 
-    def __init__(self, out, quiet: bool):
-        self.out, self.quiet = out, quiet
+    def __init__(self, out, quiet: bool, err=None):
+        self.out, self.quiet, self.err = out, quiet, err or sys.stderr
         self.tty = hasattr(out, "isatty") and out.isatty()
         self.n = 0
         self._status = False
+        self._line = ""
 
     def __call__(self, kind: str, msg: str) -> None:
+        if kind == "warn":
+            if not self.quiet and self._line:
+                self._clear()
+                self.out.write("\n")              # the open step line ends here
+                self.out.flush()
+            self.err.write(f"dsdrive-edge quantize: warning: {msg}\n")
+            self.err.flush()
+            if not self.quiet and self._line:
+                self.out.write(self._line)
+                self.out.flush()
+            return
         if self.quiet:
             return
         if kind == "step":
@@ -103,6 +116,7 @@ class Progress:
             self._clear(redraw=True)
             self.out.write(f"{msg}\n")
             self.out.flush()
+            self._line = ""
         elif kind == "status" and self.tty:
             self.out.write(f"\r\x1b[K{self._line}{msg}")
             self.out.flush()
@@ -140,7 +154,9 @@ def summary_table(result) -> str:
                        f"{'; '.join(timed)}" if timed else "")
                     + (f"; fixed: {', '.join(f'{k}={v}' for k, v in target['fixed'].items())}"
                        if target.get("fixed") else "")
-                    + (f"; {target['note']}" if target.get("note") else ""))
+                    + (f"; {target['note']}" if target.get("note") else "")
+                    + "".join(f"; {n} kept onnxruntime: OpenVINO failed ({why})"
+                              for n, why in target.get("fallbacks", {}).items()))
     return "\n".join(rows)
 
 
@@ -256,7 +272,7 @@ def quantize_main(args) -> int:
         print(f"dsdrive-edge quantize: {e}", file=err)
         return 2
     from edge.weights.checkpoint import CheckpointError
-    from quantize.pipeline import QuantizeError, build_bundle
+    from quantize.pipeline import BackendChoiceError, QuantizeError, build_bundle
     from training.features import TrainingDataError
     from training.train import TrainError
     if args.reuse and not needs_training and _up_to_date(opts):
@@ -269,7 +285,7 @@ def quantize_main(args) -> int:
         result = build_bundle(opts, Progress(sys.stdout, args.quiet))
     except (QuantizeError, CheckpointError, TrainError, TrainingDataError) as e:
         print(f"\ndsdrive-edge quantize: {e}", file=err)
-        return 1
+        return 2 if isinstance(e, BackendChoiceError) else 1
     from quantize.report import format_reports
     print()
     print(summary_table(result))

@@ -312,7 +312,8 @@ def _run_main(args, signals: SignalStop) -> int:
     about = [bundle.config.name, ", ".join(sorted({s.precision for s in bundle.stages.values()}))]
     if bundle.target:
         about.append(f"target {bundle.target}")
-    on_ov = [n for n, b in stages.backends.items() if b == "openvino"]
+    on_ov = [f"{n} ({stages.openvino_precision.get(n, 'f32')})"
+             for n, b in stages.backends.items() if b == "openvino"]
     if on_ov:
         about.append(f"on OpenVINO: {', '.join(on_ov)}")
     say(f"bundle {bundle_dir} ({'; '.join(about)}); golden check ok "

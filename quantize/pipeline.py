@@ -40,6 +40,11 @@ class QuantizeError(RuntimeError):
     """quantize cannot produce the bundle as asked (one-line message)."""
 
 
+class BackendChoiceError(QuantizeError):
+    """A stage's backend that --backend fixed cannot be built or run (exit 2: what was
+    asked for cannot be had; an optional backend that fails otherwise costs a warning)."""
+
+
 @dataclass
 class QuantizeOptions:
     """What `quantize` builds. The defaults are the CLI's (cli/quantize_cmd.py reads them
@@ -336,7 +341,8 @@ def build_bundle(opts: QuantizeOptions, progress: Progress = lambda kind, msg: N
     """Build and write the bundle for opts; returns what was written and measured.
 
     progress(kind, message): kind "step" starts a step, "done" ends it, "status" is a
-    transient line inside a step. With opts.workdir every stage's output stays there,
+    transient line inside a step, "warn" a line that must stay (an optional backend that
+    failed for a stage). With opts.workdir every stage's output stays there,
     and an error names the folder.
     """
     cfg, prec = check_options(opts)
@@ -347,7 +353,7 @@ def build_bundle(opts: QuantizeOptions, progress: Progress = lambda kind, msg: N
         except QuantizeError as e:
             if not work.keep:
                 raise
-            raise QuantizeError(f"{e} (stage outputs so far: {work.root})") from None
+            raise type(e)(f"{e} (stage outputs so far: {work.root})") from None
     result.timings = steps.total()
     return result
 
@@ -377,9 +383,10 @@ def _run_stages(opts: QuantizeOptions, cfg: ModelConfig, prec: dict[str, Precisi
     try:
         backends, target = choose_backends(
             opts, cfg, prec, {n: raw[n].path for n in STAGES}, final, settings, data.feeds,
-            lambda n: work.graph("openvino", files[n]), run.step, status)
+            {n: raw[n].torch_out for n in STAGES}, lambda n: work.graph("openvino", files[n]),
+            run.step, status, lambda m: run.progress("warn", m))
     except TargetError as e:
-        raise QuantizeError(str(e)) from None
+        raise BackendChoiceError(str(e)) from None
     parity = {n: fused[n].parity for n in STAGES}
     with run.step("evaluate", "accuracy against the PyTorch fp32 reference"):
         report = evaluate(ref, data, reference_results(ref, data, opts.reason_tokens, status),
@@ -387,6 +394,7 @@ def _run_stages(opts: QuantizeOptions, cfg: ModelConfig, prec: dict[str, Precisi
                           settings=settings)
         report["precision"] = dict(prec)
         report["backends"] = dict(backends)
+        report["backend_fallbacks"] = dict(target.get("fallbacks", {}))
         report["fp32_stage_parity_max_abs"] = parity
         work.save_report(report)
     check_accuracy(report, opts.max_waypoint_error)

@@ -48,6 +48,10 @@ MIN_WEIGHT_ELEMENTS = 4096      # smaller matmul weights stay fp32 (norm-sized, 
 # 4-token step took 16.3 / 16.5 / 16.8 ms on OpenVINO (onnxruntime's: 24.9 ms).
 GROUP = 32
 DECODERS = ("backbone", "reason")
+# An OpenVINO graph is shipped only within max(2 x onnxruntime's error, this x the output
+# scale) of PyTorch on the stage's example feeds: a bf16 or compiler fault that runs but
+# computes garbage costs the stage its OpenVINO graph, not the bundle its accuracy.
+FP32_SLACK = 1e-4
 
 
 class TargetError(ValueError):
@@ -124,6 +128,41 @@ def _int8_weight(graph, init, w: np.ndarray, group: int) -> list:
                              name=f"{name}_reshape")]
 
 
+# Ops whose second input indexes the first: a value there must be exact.
+INDEX_OPS = ("ScatterElements", "ScatterND", "GatherElements", "GatherND", "Gather")
+FLOAT_TYPES = {onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16,
+               onnx.TensorProto.DOUBLE}
+SHAPE_OPS = ("Shape", "Size")   # read a tensor's shape, never its values
+
+
+def float_index_path(model: onnx.ModelProto) -> str | None:
+    """Where a floating-point value flows into an index input (a scatter's or gather's
+    indices), or None. A backend that computes floats at bf16 or fp16 may round such a
+    value to an index that does not exist (the pillar scatter's cells up to 57599 did);
+    integer arithmetic from integer inputs cannot. Shape reads are not value flows."""
+    inferred = onnx.shape_inference.infer_shapes(model)
+    g = inferred.graph
+    types = {v.name: v.type.tensor_type.elem_type for v in (*g.input, *g.value_info, *g.output)}
+    types.update({i.name: i.data_type for i in g.initializer})
+    producer = {o: n for n in g.node for o in n.output}
+    for node in g.node:
+        if node.op_type not in INDEX_OPS or len(node.input) < 2:
+            continue
+        seen, stack = set(), [node.input[1]]
+        while stack:
+            name = stack.pop()
+            if not name or name in seen:
+                continue
+            seen.add(name)
+            src = producer.get(name)
+            if types.get(name) in FLOAT_TYPES:
+                made = f"{src.op_type} '{src.name}'" if src is not None else f"input '{name}'"
+                return f"{node.op_type} '{node.name}' indices come from float {made}"
+            if src is not None and src.op_type not in SHAPE_OPS:
+                stack.extend(src.input)
+    return None
+
+
 def standard_ops_only(model: onnx.ModelProto) -> str | None:
     """The first operator outside the standard ONNX domain, or None."""
     for node in model.graph.node:
@@ -140,9 +179,14 @@ def openvino_candidate(name: str, precision: str, fp32_path: Path, dst: Path) ->
     if name == "encoder" and precision in (Precision.FP32, Precision.INT8):
         model = onnx.load(str(fp32_path))
         folded = fold_batchnorm(model)
-        compute = "bf16" if bf16_supported() else "f32"
+        # bf16 only where the CPU computes it and no float value becomes an index (the
+        # pillar cells come in as integers since the bf16 scatter broke: issue 20).
+        unsafe = float_index_path(model) if bf16_supported() else None
+        compute = "bf16" if bf16_supported() and unsafe is None else "f32"
         settings = {"method": "fp32 graph, BatchNorm folded, OpenVINO CPU plugin",
                     "batchnorm_folded": folded, "inference_precision": compute}
+        if unsafe:
+            settings["f32_because"] = unsafe
     elif name in DECODERS and precision == Precision.INT8:
         model = onnx.load(str(fp32_path))
         n = weight_only_int8(model)
@@ -295,56 +339,116 @@ def pick(ms: dict[str, float], mb: dict[str, float] | None = None) -> str:
     return OPENVINO if extra <= MAX_EXTRA_MB else ONNXRUNTIME
 
 
+def _error(outs: list, torch_out: dict[str, np.ndarray], names: list[str]) -> float:
+    """max |candidate - PyTorch| over the stage's outputs."""
+    return max(float(np.abs(np.asarray(o, np.float32) - torch_out[n]).max())
+               for o, n in zip(outs, names))
+
+
+def _scale(torch_out: dict[str, np.ndarray]) -> float:
+    return max(max(float(np.abs(v).max()) for v in torch_out.values()), 1.0)
+
+
+def _accuracy(spec: StageSpec, cands: list[Candidate], feeds: dict[str, np.ndarray],
+              torch_out: dict[str, np.ndarray], threads: int) -> dict[str, float]:
+    """{backend: max |output - PyTorch's|} of each candidate on the stage's example feeds.
+    Also the candidate's first run: a backend that cannot load or run it raises here."""
+    names = [t.name for t in spec.outputs]
+    out = {}
+    for c in cands:
+        got = _runner(spec, c, threads)(feeds)
+        got = [got[n] for n in names] if isinstance(got, dict) else list(got)
+        out[c.backend] = _error(got, torch_out, names)
+    return out
+
+
+def accurate_enough(err: dict[str, float], torch_out: dict[str, np.ndarray]) -> str | None:
+    """Why OpenVINO's graph is not accurate enough to ship, or None: it may be off PyTorch
+    by twice onnxruntime's own error, or by FP32_SLACK of the output scale."""
+    allowed = max(2.0 * err[ONNXRUNTIME], FP32_SLACK * _scale(torch_out))
+    if not np.isfinite(err[OPENVINO]) or err[OPENVINO] > allowed:
+        return (f"its output is off PyTorch's by {err[OPENVINO]:.3g} (onnxruntime's by "
+                f"{err[ONNXRUNTIME]:.3g}; allowed {allowed:.3g})")
+    return None
+
+
+def _try_openvino(opts, cfg, name: str, prec: dict, fp32_path: Path, ort: Candidate,
+                  dst: Path, feeds: dict, torch_out: dict, step, status, record) -> Candidate | None:
+    """Stage `name`'s OpenVINO candidate, built, run once against PyTorch and (unless
+    --backend fixes it) timed against onnxruntime's; None where it has none or loses.
+    Raises whatever the optional backend raises."""
+    from edge.contract import stage_specs
+    spec = stage_specs(cfg)[name]
+    ov = openvino_candidate(name, prec[name], fp32_path, dst)
+    if ov is None:
+        if name in opts.backends:
+            raise TargetError(f"no OpenVINO graph for {name} at {prec[name]}")
+        return None
+    err = _accuracy(spec, [ort, ov], feeds, torch_out, os.cpu_count() or 1)
+    record["error_vs_pytorch"][name] = err
+    why = accurate_enough(err, torch_out)
+    if why:
+        raise TargetError(why)
+    if name in opts.backends:
+        return ov
+    with step(f"target.{name}", f"{name}: timing onnxruntime and OpenVINO here"):
+        ms, mb = measure(cfg, spec, [ort, ov], timing_feeds(spec, feeds), max_t=max_tokens(cfg, name))
+    record["measured_ms"][name], record["resident_mb"][name] = ms, mb
+    choice = pick(ms, mb)
+    status(f"{name}: onnxruntime {ms[ONNXRUNTIME]:.1f} ms {mb[ONNXRUNTIME]:.0f} MB, "
+           f"OpenVINO {ms[OPENVINO]:.1f} ms {mb[OPENVINO]:.0f} MB "
+           f"({ov.settings['inference_precision']}) -> {choice}")
+    return ov if choice == OPENVINO else None
+
+
 def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: dict[str, Path],
-                    settings: dict[str, dict], feeds: dict[str, dict], openvino_path,
-                    step, status) -> tuple[dict[str, str], dict]:
+                    settings: dict[str, dict], feeds: dict[str, dict], torch_outs: dict[str, dict],
+                    openvino_path, step, status, warn=None) -> tuple[dict[str, str], dict]:
     """Each stage's backend for opts.target: an OpenVINO graph (at openvino_path(stage))
-    where the target runs OpenVINO and the stage has one, timed against onnxruntime's on
-    this host (step(name, message) wraps each timing) unless opts.backends fixes it.
-    Updates final, settings and prec for the stages that move; returns ({stage:
-    backend}, the manifest's target record). TargetError when it cannot."""
-    from edge.contract import STAGES, stage_specs
-    from runtime.ov_backend import INSTALL, OpenVinoError, available
+    where the target runs OpenVINO and the stage has one, checked against PyTorch's
+    outputs (torch_outs) and timed against onnxruntime's on this host (step(name,
+    message) wraps each timing) unless opts.backends fixes it. Updates final, settings
+    and prec for the stages that move; returns ({stage: backend}, the manifest's target
+    record).
+
+    OpenVINO is optional: where it fails to convert, load, run, measure or match PyTorch
+    for a stage, that stage keeps onnxruntime, one warn() line names the stage and the
+    reason, and the record's `fallbacks` keeps it. Only a stage that --backend fixes on
+    OpenVINO fails the build (TargetError, one line)."""
+    from edge.contract import STAGES
+    from runtime.ov_backend import INSTALL, available, first_line
+    warn = warn or status
     backends = dict.fromkeys(STAGES, ONNXRUNTIME)
-    record = {"name": opts.target, "measured_ms": {}, "resident_mb": {},
+    record = {"name": opts.target, "measured_ms": {}, "resident_mb": {}, "error_vs_pytorch": {},
+              "fallbacks": {},
               "rule": f"OpenVINO where >= {MARGIN:.0%} faster and <= {MAX_EXTRA_MB} MB more "
-                      f"resident memory",
+                      f"resident memory, and within twice onnxruntime's error to PyTorch",
               "fixed": dict(opts.backends)}
     if OPENVINO not in TARGETS[opts.target]:
         return backends, record
     if not available():
         if OPENVINO in opts.backends.values():
-            raise TargetError(f"--backend asks for OpenVINO, which is not installed "
-                              f"(install it: {INSTALL})")
-        status(f"OpenVINO is not installed: every stage stays on onnxruntime (install it: "
-               f"{INSTALL})")
+            raise TargetError(f"--backend asks for OpenVINO, which is not installed or does not "
+                              f"import (install it: {INSTALL})")
+        warn(f"OpenVINO is not installed or does not import: every stage stays on "
+               f"onnxruntime (install it: {INSTALL})")
         record["note"] = "OpenVINO not installed when built"
         return backends, record
-    specs = stage_specs(cfg)
     for name in STAGES:
         if opts.backends.get(name) == ONNXRUNTIME:
             continue
-        ov = openvino_candidate(name, prec[name], fp32_paths[name], openvino_path(name))
-        if ov is None:
+        ort = Candidate(ONNXRUNTIME, final[name], settings[name])
+        try:
+            ov = _try_openvino(opts, cfg, name, prec, fp32_paths[name], ort, openvino_path(name),
+                               feeds[name], torch_outs[name], step, status, record)
+        except Exception as e:        # an optional backend may raise anything: keep onnxruntime
+            why = first_line(e)
             if name in opts.backends:
-                raise TargetError(f"--backend {name}=openvino: no OpenVINO graph for "
-                                  f"{name} at {prec[name]}")
+                raise TargetError(f"--backend {name}=openvino: {why}") from None
+            record["fallbacks"][name] = why
+            warn(f"{name}: OpenVINO failed, keeping onnxruntime ({why})")
             continue
-        choice = opts.backends.get(name)
-        if choice is None:
-            ort = Candidate(ONNXRUNTIME, final[name], settings[name])
-            with step(f"target.{name}", f"{name}: timing onnxruntime and OpenVINO here"):
-                try:
-                    ms, mb = measure(cfg, specs[name], [ort, ov],
-                                     timing_feeds(specs[name], feeds[name]),
-                                     max_t=max_tokens(cfg, name))
-                except (OpenVinoError, RuntimeError) as e:
-                    raise TargetError(f"{name}: timing the OpenVINO graph failed ({e})") from None
-                record["measured_ms"][name], record["resident_mb"][name] = ms, mb
-                choice = pick(ms, mb)
-                status(f"{name}: onnxruntime {ms[ONNXRUNTIME]:.1f} ms {mb[ONNXRUNTIME]:.0f} MB, "
-                       f"OpenVINO {ms[OPENVINO]:.1f} ms {mb[OPENVINO]:.0f} MB -> {choice}")
-        if choice == OPENVINO:
+        if ov is not None:
             backends[name], final[name] = OPENVINO, ov.path
             settings[name] = dict(ov.settings, exporter=settings[name].get("exporter"))
             prec[name] = Precision.FP32 if name == "encoder" else prec[name]

@@ -33,7 +33,7 @@ class OpenVinoError(RuntimeError):
 def available() -> bool:
     try:
         import openvino  # noqa: F401
-    except ImportError:
+    except Exception:            # ImportError, or a broken install's OSError / RuntimeError
         return False
     return True
 
@@ -44,7 +44,8 @@ def bf16_supported() -> bool:
     return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
 
 
-def _first_line(e: BaseException) -> str:
+def first_line(e: BaseException) -> str:
+    """An exception as one line (<= 300 characters): what a status line or error shows."""
     text = str(e).strip()
     return text.splitlines()[0][:300] if text else type(e).__name__
 
@@ -56,7 +57,7 @@ def read_onnx(path: Path):
         fe = FrontEndManager().load_by_framework("onnx")
         return fe.convert(fe.load(str(path), False))
     except Exception as e:            # the frontend raises its own GeneralFailure types
-        raise OpenVinoError(f"{path}: openvino cannot read it ({_first_line(e)})") from None
+        raise OpenVinoError(f"{path}: openvino cannot read it ({first_line(e)})") from None
 
 
 class OvRunner:
@@ -92,7 +93,7 @@ class OvRunner:
                 del fixed
             self._requests[None] = core.compile_model(model, "CPU", cfg).create_infer_request()
         except Exception as e:
-            raise OpenVinoError(f"{path}: openvino cannot compile it ({_first_line(e)})") from None
+            raise OpenVinoError(f"{path}: openvino cannot compile it ({first_line(e)})") from None
         del model
 
     def run(self, feeds: dict[str, np.ndarray], t: int = 0) -> dict[str, np.ndarray]:

@@ -61,10 +61,12 @@ def count_stages(bundle) -> dict[str, GraphCost]:
 
 def build_report(profile: Profile, bundle, collector: Collector,
                  costs: dict[str, GraphCost], start_report=None,
-                 backends: dict[str, str] | None = None) -> dict:
+                 backends: dict[str, str] | None = None,
+                 openvino_precision: dict[str, str] | None = None) -> dict:
     """Everything the profile command prints and writes, with verdicts per target.
     backends: the backend each stage ran on (BundleStages.backends; default: the
-    manifest's)."""
+    manifest's); openvino_precision: the precision each OpenVINO stage computes at
+    (BundleStages.openvino_precision)."""
     host_is_device = host_matches(profile)
     stages = stage_rows(collector, costs, profile)
     tick = summarize(collector.planning_ms.values(), PS)
@@ -88,6 +90,7 @@ def build_report(profile: Profile, bundle, collector: Collector,
                    "precisions": {n: s.precision for n, s in bundle.stages.items()},
                    "target": bundle.target,
                    "backends": dict(backends or {n: s.backend for n, s in bundle.stages.items()}),
+                   "openvino_precision": dict(openvino_precision or {}),
                    "weight_bytes": bundle.weight_bytes},
         "ticks": {"measured": collector.ticks, "warmup_excluded": collector.warmup_ticks,
                   "deadline_misses_on_host": collector.misses, "faults": collector.faults,
@@ -190,6 +193,8 @@ def markdown(report: dict) -> str:
     out.append(f"# dsdrive-edge profile: {r['profile']} ({r['device']})\n")
     out.append(f"bundle {r['bundle']['dir']} ({r['bundle']['preset']}: "
                + ", ".join(f"{k} {v} on {r['bundle']['backends'][k]}"
+                           + (f" at {r['bundle']['openvino_precision'][k]}"
+                              if k in r["bundle"].get("openvino_precision", {}) else "")
                            for k, v in r["bundle"]["precisions"].items()) + ")  ")
     out.append(f"{host}; {r['ticks']['measured']} ticks measured after "
                f"{r['ticks']['warmup_excluded']} warm-up ticks\n")

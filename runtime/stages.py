@@ -272,6 +272,7 @@ class BundleStages:
         its bound buffers, for each stage entry."""
         self.sessions = {}
         self._bound = {}
+        self.openvino_precision: dict[str, str] = {}    # OpenVINO stage -> compute precision
         max_t = {"encoder": 0, "backbone": MAX_BACKBONE_T, "plan_heads": 0,
                  "reason": max_reason_t(self.cfg)}
         for name, entry in entries.items():
@@ -293,6 +294,7 @@ class BundleStages:
         # which is bf16 on AMX hosts), then the profile's settings.
         config = {"INFERENCE_PRECISION_HINT": entry.quantization.get("inference_precision", "f32"),
                   **self.openvino_config}
+        self.openvino_precision[entry.name] = str(config["INFERENCE_PRECISION_HINT"])
         try:
             return ov_backend.OvRunner(entry.path, [t.name for t in entry.inputs],
                                        [t.name for t in entry.outputs], self.intra_threads,
