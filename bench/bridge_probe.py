@@ -21,7 +21,7 @@ from edge.history import pad_instruction
 from edge.model.build import build_model
 from edge.model.dsdrive import SENSOR_INPUTS
 from edge.sensors import preprocess
-from edge.sources import SyntheticSource
+from world.source import SyntheticSource
 from quantize.pipeline import load_tokenizer
 
 PLACES = ("encoder queries [6x256]", "encoder BEV mean [256]", "Q-Former out [4x768]",

@@ -170,7 +170,7 @@ def reference_worker(preset: str, frames: int, window: int, threads: int) -> dic
     from edge.config import get_preset
     from edge.model.build import build_model
     from edge.model.dsdrive import ReferenceAgent
-    from edge.sources import SyntheticSource
+    from world.source import SyntheticSource
     from quantize.pipeline import load_tokenizer
     torch.set_num_threads(threads)
     cfg = get_preset(preset)
@@ -227,7 +227,7 @@ def ours_worker(bundle_dir: str, frames: int, window: int, threads: int, reps: i
     verified bundle, sessions, golden check), then the backbone/reason steps alone."""
     import dataclasses
 
-    from edge.sources import SyntheticSource
+    from world.source import SyntheticSource
     from runtime.kvcache import KVCache
     from runtime.loop import LoopOptions, build_loop
     from runtime.profiler import Collector

@@ -38,7 +38,7 @@ from edge.config import VisionConfig, get_preset
 from edge.model.dsdrive import SENSOR_INPUTS as SENSORS
 from edge.model.vision import VisionEncoder
 from edge.sensors import preprocess
-from edge.sources import SyntheticSource
+from world.source import SyntheticSource
 from ort_profile import profile
 
 

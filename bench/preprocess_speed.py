@@ -29,7 +29,7 @@ from edge.config import VisionConfig
 from edge.imageops import resize_crop_reference
 from edge.sensors import (VIEWS, Preprocessor, alloc_inputs, preprocess, preprocess_image,
                           preprocess_lidar, preprocess_lidar_reference, preprocess_reference)
-from edge.sources import SyntheticSource
+from world.source import SyntheticSource
 
 VISION = VisionConfig()          # the grid the LiDAR cells are computed for
 

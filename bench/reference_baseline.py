@@ -19,7 +19,7 @@ import torch
 from edge.config import get_preset
 from edge.model.build import build_model
 from edge.model.dsdrive import ReferenceAgent
-from edge.sources import SyntheticSource
+from world.source import SyntheticSource
 from edge.tokenizer import Tokenizer
 from edge.weights.gguf_llama import find_smollm2_gguf
 

@@ -34,9 +34,9 @@ import torch
 
 from bridge_probe import encode, loso_predict
 from edge.config import get_preset
-from edge.drive import constant_velocity_waypoints
+from world.truth import constant_velocity_waypoints
 from edge.model.build import build_model
-from edge.sources import SyntheticSource
+from world.source import SyntheticSource
 from quantize.pipeline import load_tokenizer
 from training.features import parse_seeds
 

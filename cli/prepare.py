@@ -27,7 +27,7 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
     """Load the profile, verify the bundle, open its sessions, run the golden check,
     open the source: everything `run` and `profile` need before the loop. SetupError."""
     from edge.paths import default_bundle_dir
-    from edge.sources import SourceError, open_source
+    from world.source import SourceError, open_source
     from edge.tokenizer import Tokenizer, TokenizerError
     from runtime.bundle import BundleError, load_bundle
     from runtime.profiles import AUTO, ProfileError, auto_profile, load_profile

@@ -1,6 +1,6 @@
 """Reading input files into memory we own, refusing what could block or blow up. No torch.
 
-Used for replay frames (edge.sources) and the bundle's token table (runtime.bundle):
+Used for replay frames (world.replay) and the bundle's token table (runtime.bundle):
 - only a regular file is read (opened O_NONBLOCK, so a FIFO nobody writes or a device
   is refused at once instead of blocking the reader for good), and only up to a size;
 - a .npy header is checked against the file's size before anything is allocated (a

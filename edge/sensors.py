@@ -18,8 +18,6 @@ from edge import kernels
 from edge.config import FRONT_SIZE, MAX_POINTS, POINT_FEATURES, SIDE_SIZE, VisionConfig
 from edge.imageops import resize_crop_normalise, resize_crop_reference, resize_plan
 
-if TYPE_CHECKING:
-    from edge.drive import DriveTruth
 
 # Camera geometry: name -> raw (H, W, 3). Raw RGB, H x W x 3, uint8.
 FRONT_SHAPE = (900, 1200, 3)
@@ -73,7 +71,8 @@ class Frame:
     instruction: str
     notice: str | None = None    # None when no notice arrived with this frame
     timestamp: float = 0.0       # s
-    truth: "DriveTruth | None" = None   # ground truth (pose, end, scene); never a model input
+    truth: object | None = None          # a source's ground truth (the synthetic world's
+                                          # world.truth.DriveTruth); never a model input
 
 
 def _check_text(name: str, text: object) -> None:

@@ -130,7 +130,7 @@ def eval_data(cfg: ModelConfig, tokenizer, episodes: int = 6, frames: int = 8,
     its own instruction (the source's list, cycled) and starts where the last one ended.
     """
     from edge.sensors import preprocess
-    from edge.sources import DEFAULT_INSTRUCTIONS, SyntheticSource
+    from world.source import DEFAULT_INSTRUCTIONS, SyntheticSource
     source = SyntheticSource(seed=seed)
     rng = np.random.default_rng(seed)
     out = []

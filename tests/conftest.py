@@ -28,7 +28,7 @@ def tiny_model():
 @pytest.fixture
 def frames():
     """A deterministic stream of synthetic frames (call next() on it)."""
-    from edge.sources import SyntheticSource
+    from world.source import SyntheticSource
     return iter(SyntheticSource(seed=0))
 
 

@@ -233,7 +233,7 @@ def test_openvino_and_its_onnxruntime_fallback_plan_alike(ov_bundle, frames):
     assert set(on_ort.sessions) == set(STAGES)
     assert any("built for OpenVINO" in n for n in on_ort.notes)
     golden_check(b, on_ort)                                   # the fallback is admitted
-    from edge.sources import SyntheticSource
+    from world.source import SyntheticSource
     a = _plan(b, on_ov, iter(SyntheticSource(seed=3)))
     c = _plan(b, on_ort, iter(SyntheticSource(seed=3)))
     assert np.all(np.isfinite(a)) and np.max(np.abs(a - c)) <= PLAN_TOLERANCE_M

@@ -13,7 +13,7 @@ from edge.config import TINY
 from edge.history import RESET_END, RESET_INSTRUCTION, RESET_MAX_FRAMES
 from edge.model.build import build_model
 from edge.model.dsdrive import ReferenceAgent
-from edge.sources import SyntheticSource
+from world.source import SyntheticSource
 from edge.tokenizer import Tokenizer
 from runtime.bundle import load_bundle
 from runtime.driver import Planner, Reasoner

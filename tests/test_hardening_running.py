@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from edge.control import SAFE_STOP
-from edge.sources import ReplaySource, SourceError, write_replay
+from world.replay import ReplaySource, SourceError, write_replay
 from cli.run_cmd import JsonLog
 from runtime.testing import FakeStages
 from tests.hardening_helpers import assert_every_tick_controls, drive, hloop
@@ -111,7 +111,7 @@ def test_an_oversize_png_costs_no_big_allocation(tmp_path):
     root = _replay(tmp_path, 1)
     _bomb_png(_as_file(root, "rgb_front/0000.png"))
     # VmHWM: this interpreter's own peak (ru_maxrss would keep pytest's across exec)
-    code = ("import sys; from edge.sources import ReplaySource\n"
+    code = ("import sys; from world.replay import ReplaySource\n"
             "try: ReplaySource(sys.argv[1]).next_frame()\nexcept Exception as e: print(type(e).__name__)\n"
             "print(next(int(ln.split()[1]) // 1024 for ln in open('/proc/self/status')"
             " if ln.startswith('VmHWM:')))")

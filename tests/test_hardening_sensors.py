@@ -357,7 +357,7 @@ def cli_bundle(tmp_path_factory):
 
 def test_run_cli_holds_on_bad_replay_frames_and_logs_why(cli_bundle, tmp_path, capsys):
     from cli.main import main
-    from edge.sources import write_replay
+    from world.replay import write_replay
     from tests.test_loop import fast_profile
     seq = list(frames(3)) + [frame(3, speed=float("nan"))] + list(frames(2, start=4)) + \
         [frame(6, instruction="Turn left \udcff")] + list(frames(2, start=7))
@@ -380,7 +380,7 @@ def test_run_cli_holds_on_bad_replay_frames_and_logs_why(cli_bundle, tmp_path, c
 
 
 def test_an_unreadable_replay_frame_is_skipped_and_the_replay_goes_on(tmp_path):
-    from edge.sources import ReplaySource, write_replay
+    from world.replay import ReplaySource, write_replay
     write_replay(frames(8), tmp_path / "drive")
     (tmp_path / "drive/lidar/0004.npy").write_bytes(b"\x93NUMPY garbage")
     loop = hloop(ReplaySource(tmp_path / "drive"))

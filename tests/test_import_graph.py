@@ -1,11 +1,16 @@
-"""The package graph is a DAG (docs/design.md): edge (with edge.contract) <- runtime <-
-quantize <- training <- cli. No module imports a package above its own, not even inside a
-function, so the on-device path (edge, runtime) can ship without the export side."""
+"""The package graph is a DAG (docs/design.md): edge (with edge.contract) <- runtime,
+edge <- world (the synthetic world, beside the car's code), then quantize <- training <-
+cli over both. No module imports a package it may not, not even inside a function, so the
+on-device path (edge, runtime) ships without the world and the export side."""
 import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LEVEL = {"edge": 0, "runtime": 1, "quantize": 2, "training": 3, "cli": 4}
+ALLOWED = {"edge": set(), "runtime": {"edge"}, "world": {"edge"},
+           "quantize": {"edge", "runtime", "world"},
+           "training": {"edge", "runtime", "world", "quantize"},
+           "cli": {"edge", "runtime", "world", "quantize", "training"}}
+LEVEL = ALLOWED
 
 
 def imported_packages(path: Path) -> set[str]:
@@ -24,10 +29,10 @@ def imported_packages(path: Path) -> set[str]:
 
 def test_no_package_imports_one_above_it():
     upward = []
-    for pkg, level in LEVEL.items():
+    for pkg, allowed in ALLOWED.items():
         for path in sorted((ROOT / pkg).rglob("*.py")):
-            for dep in imported_packages(path):
-                if LEVEL[dep] > level:
+            for dep in imported_packages(path) - {pkg}:
+                if dep not in allowed:
                     upward.append(f"{path.relative_to(ROOT)} imports {dep}")
     assert not upward, "imports against the package graph:\n" + "\n".join(upward)
 

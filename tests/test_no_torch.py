@@ -7,10 +7,10 @@ SCRIPT = r"""
 import sys
 import runtime.loop, runtime.bundle, runtime.stages, cli.run_cmd, runtime.memory
 import runtime.scheduler, runtime.kvcache, runtime.profiler, runtime.stats, runtime.trace
-import edge.sensors, edge.control, edge.sources, edge.drive, edge.teacher
+import edge.sensors, edge.control, world.source, world.replay, world.teacher
 import dataclasses
 from edge.config import TINY, with_overrides
-from edge.sources import SyntheticSource
+from world.source import SyntheticSource
 from runtime.loop import Loop, LoopOptions
 from runtime.testing import FakeClock
 from runtime.profiles import load_profile

@@ -58,7 +58,7 @@ def test_agent_one_frame(tiny_model, tokenizer, frames):
 
 
 def test_agent_follows_stride_and_is_deterministic(tiny_model, tokenizer):
-    from edge.sources import SyntheticSource
+    from world.source import SyntheticSource
     runs = []
     for _ in range(2):
         agent = ReferenceAgent(tiny_model, tokenizer, history=NO_END_RESET)
@@ -71,7 +71,7 @@ def test_agent_follows_stride_and_is_deterministic(tiny_model, tokenizer):
 
 def test_newest_frame_only_sees_its_causal_prefix(tiny_model, tokenizer):
     """Transient frames leave no trace: step 6's result does not depend on frames 5's content."""
-    from edge.sources import SyntheticSource
+    from world.source import SyntheticSource
     src = list(f for _, f in zip(range(8), SyntheticSource(seed=5)))
     a = ReferenceAgent(tiny_model, tokenizer, history=NO_END_RESET)
     ra = [a.step(f) for f in src[:7]]
@@ -97,7 +97,7 @@ def test_smol_one_frame(tokenizer):
     """smol with the real SmolLM2 backbone: the shapes of MODEL_SPEC on one frame."""
     from edge.config import SMOL
     from edge.model.build import build_model
-    from edge.sources import SyntheticSource
+    from world.source import SyntheticSource
     model, prov = build_model(SMOL)
     assert prov["backbone"].startswith("gguf:") and prov["vision"] == "untrained (seed 0)"
     frame = next(iter(SyntheticSource(seed=1)))

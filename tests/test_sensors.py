@@ -13,7 +13,7 @@ from edge.imageops import center_crop_offset, resize_crop, resize_crop_reference
 from edge.sensors import (IMAGENET_MEAN, IMAGENET_STD, MAX_RAW_POINTS, Frame, FrameError,
                           Preprocessor, alloc_inputs, preprocess, preprocess_lidar,
                           preprocess_lidar_reference, preprocess_reference, validate)
-from edge.sources import SyntheticSource
+from world.source import SyntheticSource
 
 VISION = VisionConfig()
 
@@ -341,7 +341,7 @@ def test_preprocess_rejects_bad_frame():
 
 
 def test_modules_do_not_import_torch():
-    code = ("import sys; import edge.sensors, edge.imageops, edge.control, edge.sources, "
+    code = ("import sys; import edge.sensors, edge.imageops, edge.control, world.source, "
             "edge.answer; sys.exit(1 if 'torch' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 

@@ -1,4 +1,4 @@
-"""Synthetic and replay sources (edge/sources.py)."""
+"""Synthetic and replay sources (world/source.py, world/replay.py)."""
 from __future__ import annotations
 
 import json
@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from edge.sensors import Frame, preprocess_lidar, validate
-from edge.sources import (DEFAULT_NOTICES, ReplaySource, SourceError, SyntheticSource,
-                          open_source, write_replay)
+from world.replay import write_replay
+from world.source import (DEFAULT_NOTICES, ReplaySource, SourceError, SyntheticSource,
+                          open_source)
 
 FIELDS = ("front", "left", "right", "rear", "lidar")
 
@@ -57,7 +58,7 @@ def test_synthetic_frames_valid_and_plausible(synth):
         validate(f, prev)
         prev = f.timestamp
         assert f.timestamp == pytest.approx(i / 10.0)
-        assert 20_000 <= len(f.lidar) <= 30_000 and f.lidar.dtype == np.float32
+        assert 15_000 <= len(f.lidar) <= 33_000 and f.lidar.dtype == np.float32
         speeds.append(f.speed)
     assert 0.0 < min(speeds) and max(speeds) < 15.0
     assert max(abs(np.diff(speeds))) < 0.5                  # smooth at 10 Hz
@@ -65,8 +66,8 @@ def test_synthetic_frames_valid_and_plausible(synth):
     assert not np.array_equal(f0.front, f1.front)           # the scene moves
     assert not np.array_equal(f0.left, f1.left)
     sky, road = f0.front[0, 600].astype(int), f0.front[-1, 600].astype(int)
-    assert sky[2] > sky[0] + 50                             # blue sky on top
-    assert road.max() - road.min() < 10                     # grey road below
+    assert sky[2] > sky[0] + 40                             # blue sky on top
+    assert road.max() - road.min() < 15                     # grey road below
 
 
 def test_synthetic_lidar_has_ego_roof_and_ground(synth):
@@ -80,9 +81,13 @@ def test_synthetic_lidar_has_ego_roof_and_ground(synth):
 def test_synthetic_instructions_and_notices():
     src = SyntheticSource(instructions=("A.", "B."), instruction_every=2)
     assert [src.frame_at(i).instruction for i in range(5)] == ["A.", "A.", "B.", "B.", "A."]
-    notices = {i: src.frame_at(i).notice for i in range(0, 300)}
-    got = {i: n for i, n in notices.items() if n is not None}
-    assert got == {75: DEFAULT_NOTICES[0], 225: DEFAULT_NOTICES[1]}
+    # notices come from events in the world, on the frame they happen
+    got = {i: src.scene_at(i)[3] for i in range(0, 1500) if src.scene_at(i)[3]}
+    assert got and set(got.values()) <= set(DEFAULT_NOTICES)
+    for i, text in got.items():
+        truth = src.scene_at(i + 5)[1]
+        if "light" in text:
+            assert truth.light_state in ("yellow", "red")
 
 
 def test_synthetic_arguments_checked():
@@ -100,13 +105,13 @@ def test_synthetic_frame_timing(synth):
         synth.frame_at(i)
         times.append(time.perf_counter() - t0)
     print(f"\nsynthetic frame: min {min(times) * 1e3:.2f} ms, median {np.median(times) * 1e3:.2f} ms")
-    assert min(times) < 0.2                                 # generous: shared CI cores
+    assert min(times) < 0.5                                 # generous: shared CI cores
 
 
 # ------------------------------------------------------------------------------ replay
 
 def test_replay_round_trip(tmp_path, synth):
-    frames = [synth.frame_at(i) for i in (0, 1, 75)]        # 75 carries a notice
+    frames = [synth.frame_at(i) for i in (0, 1, 153)]       # 153 carries a notice
     assert write_replay(frames, tmp_path) == 3
     replay = ReplaySource(tmp_path)
     assert len(replay) == 3

@@ -1,18 +1,18 @@
-"""The teacher's think-and-answer text (edge/teacher.py)."""
+"""The teacher's think-and-answer text (world/teacher.py)."""
 from __future__ import annotations
 
 import numpy as np
 
 from edge.answer import parse_waypoints
 from edge.config import SMOL
-from edge.sources import SyntheticSource
-from edge.teacher import teacher_text
+from world.source import SyntheticSource
+from world.teacher import teacher_text
 
 
 def test_teacher_answers_parse_fit_and_vary(tokenizer):
     src = SyntheticSource(seed=3)
     texts, lengths = set(), []
-    for i in range(0, 600, 8):
+    for i in range(0, 1600, 16):
         f = src.frame_at(i)
         gt = src.waypoints_at(i)
         text = teacher_text(f.truth, f.speed, gt, variant=i // 8)
@@ -25,5 +25,5 @@ def test_teacher_answers_parse_fit_and_vary(tokenizer):
     assert max(lengths) <= SMOL.reasoning.max_new_tokens
     assert len(texts) > 20                                   # templates and facts vary
     joined = " ".join(texts)
-    for phrase in ("ahead", "lane", "Plan: Slow down", "stop"):
+    for phrase in ("ahead", "lane", "Plan: Slow down", "stop", "traffic light ahead is red"):
         assert phrase in joined

@@ -94,7 +94,8 @@ def test_train_out_must_be_safetensors(tmp_path, capsys):
 
 
 def test_replay_drive_gives_the_synthetic_targets(tmp_path):
-    from edge.sources import SyntheticSource, write_replay
+    from world.source import SyntheticSource
+    from world.replay import write_replay
     from training.features import DriveSpec, read_drive
     src = SyntheticSource(seed=2)
     write_replay((src.frame_at(i) for i in range(60)), tmp_path)
@@ -106,7 +107,8 @@ def test_replay_drive_gives_the_synthetic_targets(tmp_path):
 
 
 def test_replay_without_poses_is_refused(tmp_path):
-    from edge.sources import SyntheticSource, write_replay
+    from world.source import SyntheticSource
+    from world.replay import write_replay
     from training.features import DriveSpec, TrainingDataError, read_drive
     f = SyntheticSource(seed=2).frame_at(0)
     f.truth = None

@@ -19,7 +19,7 @@ def tiny_stages() -> SimpleNamespace:
     from edge.model.build import build_model
     from edge.model.dsdrive import pad_instruction
     from edge.sensors import preprocess
-    from edge.sources import DEFAULT_INSTRUCTIONS, SyntheticSource
+    from world.source import DEFAULT_INSTRUCTIONS, SyntheticSource
     from quantize.export import export_stage
     from quantize.pipeline import load_tokenizer
     from edge.contract import STAGES, stage_specs

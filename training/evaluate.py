@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from edge.answer import parse_waypoints
-from edge.drive import constant_velocity_waypoints
+from world.truth import constant_velocity_waypoints
 from edge.heads import p_end_from_logits
 from edge.model.dsdrive import DSDrive
 from training.fit import Dataset, answer_inputs, penalised, seen_before

@@ -27,11 +27,11 @@ import numpy as np
 import torch
 
 from edge.config import ModelConfig
-from edge.drive import waypoints_from_poses
+from world.truth import waypoints_from_poses
 from edge.history import History
 from edge.model.dsdrive import SENSOR_INPUTS, DSDrive, pad_instruction
 from edge.sensors import Frame, preprocess
-from edge.teacher import teacher_text
+from world.teacher import teacher_text
 
 FEATURES_VERSION = 2
 
@@ -88,7 +88,7 @@ def parse_sources(items: list[str], frames: int) -> list[DriveSpec]:
 
 def read_drive(spec: DriveSpec, tick_hz: float = 10.0) -> tuple[list[Frame], np.ndarray]:
     """The drive's frames and their ground-truth waypoints [N, 5, 2] (from the poses)."""
-    from edge.sources import ReplaySource, SourceError, SyntheticSource
+    from world.source import ReplaySource, SourceError, SyntheticSource
     if spec.kind == "synthetic":
         src = SyntheticSource(seed=int(spec.arg), tick_hz=tick_hz)
         frames = [src.frame_at(i) for i in range(spec.frames)]

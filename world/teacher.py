@@ -2,21 +2,23 @@
 
 DSDrive's teacher (MODEL_SPEC 9) is a VLM prompted in four parts (scene, key objects,
 plan, explanation) with the ground-truth waypoints, so its answer ends in them. This one
-writes the same parts from `edge.drive.DriveTruth` with templates, short enough that the
+writes the same parts from `world.truth.DriveTruth` with templates, short enough that the
 whole answer fits `ReasoningConfig.max_new_tokens` (128 SmolLM2 tokens for smol; the
 waypoints alone take about 65, digits being single tokens). The final answer is
 `edge.answer.format_waypoints` of the waypoints rounded to 0.1 m: finer digits are noise
 a head cannot read from one frame, and 0.1 m is well inside the 0.5 m answer goal.
+Every fact it states is one the world rendered (the light only when one is in range).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from edge.answer import format_waypoints
-from edge.drive import DriveTruth
+from world.road import curvature_sign
+from world.truth import DriveTruth
 
 WAYPOINT_ROUNDING = 0.1      # m
-_LANES = ("left", "middle", "right")
+LANES = ("left", "middle", "right")
 
 _SCENE = {
     "straight": ("The road ahead is straight.", "We are on a straight road."),
@@ -28,23 +30,20 @@ _LEAD = {
     "stopped": ("A stopped car is {d} m ahead.", "The car {d} m ahead has stopped."),
     "moving": ("A car is {d} m ahead in our lane.", "The lead car is {d} m ahead."),
 }
+_LIGHT = "The traffic light ahead is {state}."
 _LANE = ("We are in the {lane} lane.", "We drive in the {lane} lane.")
 _PLAN = {
     "done": "The instruction is complete.",
     "stay": "Stay stopped behind it.",
     "stop": "Slow down and stop behind it.",
+    "light_stop": "Stop at the light.",
+    "light_wait": "Wait for the green light.",
     "slow": "Slow down.",
     "faster": "Speed up.",
     "keep": "Keep the current speed.",
     "change_left": "Change to the left lane.",
     "change_right": "Change to the right lane.",
 }
-
-
-def _scene(curvature: float) -> str:
-    if abs(curvature) < 1 / 400:
-        return "straight"
-    return "left" if curvature > 0 else "right"
 
 
 def plan_of(truth: DriveTruth, speed: float, waypoints: np.ndarray) -> str:
@@ -55,7 +54,11 @@ def plan_of(truth: DriveTruth, speed: float, waypoints: np.ndarray) -> str:
         return "done"
     if truth.manoeuvre in ("change_left", "change_right") and abs(wp[4, 0]) > 1.0:
         return truth.manoeuvre
+    red = truth.light_state in ("red", "yellow")
     lead = truth.lead_distance is not None
+    light_first = red and (not lead or (truth.light_distance or 0.0) < truth.lead_distance)
+    if light_first and v_end < 1.0:
+        return "light_wait" if speed < 0.5 else "light_stop"
     if lead and speed < 0.5 and v_end < 0.5:
         return "stay"
     if lead and v_end < 1.0:
@@ -70,14 +73,16 @@ def plan_of(truth: DriveTruth, speed: float, waypoints: np.ndarray) -> str:
 def teacher_text(truth: DriveTruth, speed: float, waypoints: np.ndarray, variant: int) -> str:
     """Think-and-answer text for one frame; `variant` picks the templates (deterministic)."""
     pick = lambda options, k: options[(variant >> k) % len(options)]
-    scene = pick(_SCENE[_scene(truth.road_curvature)], 0)
+    parts = [pick(_SCENE[curvature_sign(truth.road_curvature)], 0)]
     if truth.lead_distance is None:
-        lead = pick(_LEAD["none"], 1)
+        parts.append(pick(_LEAD["none"], 1))
     else:
         kind = "stopped" if (truth.lead_speed or 0.0) < 0.2 else "moving"
-        lead = pick(_LEAD[kind], 1).format(d=int(round(truth.lead_distance)))
-    lane = pick(_LANE, 2).format(lane=_LANES[min(max(truth.lane, 0), 2)])
-    plan = _PLAN[plan_of(truth, speed, waypoints)]
+        parts.append(pick(_LEAD[kind], 1).format(d=int(round(truth.lead_distance))))
+    if truth.light_state != "none":
+        parts.append(_LIGHT.format(state=truth.light_state))
+    parts.append(pick(_LANE, 2).format(lane=LANES[min(max(truth.lane, 0), 2)]))
+    parts.append(f"Plan: {_PLAN[plan_of(truth, speed, waypoints)]}")
     step = WAYPOINT_ROUNDING
     rounded = np.round(np.asarray(waypoints, np.float64) / step) * step
-    return f"{scene} {lead} {lane} Plan: {plan} {format_waypoints(rounded)}"
+    return " ".join(parts) + " " + format_waypoints(rounded)
