@@ -31,6 +31,12 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("train", help="fit the planning and reasoning heads",
                               description=DESCRIPTION)
     add_preset(p, T.preset)
+    p.add_argument("--stage", choices=("heads", "perception"), default="heads",
+                   help="heads (default): llm_proj and the heads on the frozen parts; "
+                        "perception: the vision encoder, ln_vision and the Q-Former on the "
+                        "synthetic world's truth (LMDrive's stage 1; training/perception.py)")
+    p.add_argument("--stride", type=int, default=4,
+                   help="perception: frames between training samples (default: 4)")
     p.add_argument("--source", action="append", default=[], metavar="SPEC",
                    help="training drives (repeatable): synthetic:SEEDS (e.g. 0-3 or 0,2,5) or "
                         f"replay:DIR with poses in its measurements (default: "
@@ -40,8 +46,9 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                         f"{' '.join(DEFAULT_HOLDOUT)})")
     p.add_argument("--out", required=True, metavar="FILE.safetensors",
                    help="checkpoint to write (the report goes beside it as FILE.json)")
-    p.add_argument("--frames", type=int, default=T.frames,
-                   help=f"frames per synthetic drive, 10 Hz (default: {T.frames})")
+    p.add_argument("--frames", type=int, default=None,
+                   help=f"frames per synthetic drive, 10 Hz (default: {T.frames}; perception: "
+                        f"800)")
     p.add_argument("--steps", type=int, default=None,
                    help=f"optimizer steps (default per preset: {per_preset(0, '')})")
     p.add_argument("--batch", type=int, default=F.batch,
@@ -98,6 +105,9 @@ def _fail(msg: str, code: int) -> int:
 
 
 def train_main(args) -> int:
+    if args.stage == "perception":
+        from cli.perception_cmd import perception_main
+        return perception_main(args)
     from edge.config import PRESETS
     from training.bridge import BridgeFitOptions
     from training.features import TrainingDataError, parse_sources
@@ -105,6 +115,8 @@ def train_main(args) -> int:
                                 check_output, default_fit, train)
     if args.preset not in PRESETS:
         return _fail(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}", 2)
+    if args.frames is None:
+        args.frames = TrainOptions.frames
     for name, v, lo in (("--frames", args.frames, 8), ("--batch", args.batch, 1),
                         ("--threads", args.threads, 1), ("--answers", args.answers, 0)):
         if v < lo:

@@ -64,6 +64,10 @@ class QFormerConfig:
     n_query: int = TOKENS_PER_FRAME
     max_positions: int = 512
     ln_eps: float = 1e-12
+    # True: the word table is the backbone's token table times a fixed seeded projection
+    # to `hidden` (edge.model.build.derive_qformer_words): derived, never trained nor
+    # shipped (a compact Q-Former's own 49152-row table would be most of its weights).
+    words_from_backbone: bool = False
 
 
 @dataclass(frozen=True)
@@ -289,7 +293,27 @@ def check_config(cfg: "ModelConfig") -> None:
         raise ConfigError("history.max_frames must be at least history.stride")
 
 
-SMOL = ModelConfig(name="smol")
+# The compact encoder for two CPU cores (issue "the car sees"): the same interfaces as
+# LMDrive's (5 views + LiDAR -> BEV queries -> 106 pooled tokens -> Q-Former -> 4 tokens),
+# 1.7 GFLOP a frame against LMDrive's 53 (torch.utils.flop_counter, convs and matmuls):
+# a ResNet-D of one bottleneck per stage at a quarter of ResNet-50's widths, one encoder
+# and one decoder layer with FFN 512, 16-channel pillars at 0.5 m, and a 20 x 20 BEV
+# grid at 2 m (x -2..38 m ahead, y +-20 m; the pillars see -12..48 m by +-30 m).
+COMPACT_VISION = VisionConfig(
+    d_model=256, n_heads=8, ffn_dim=512, enc_layers=1, dec_layers=1,
+    resnet_layers=(1, 1, 1, 1), resnet_stem_width=8, resnet_widths=(16, 32, 64, 128),
+    pillar_features=16, lidar_channels=(16, 32, 32), lidar_layers=(2, 2, 2),
+    lidar_up_channels=32, x_range=(-12.0, 48.0), y_range=(-30.0, 30.0), pixels_per_metre=2,
+    bev_size=20, bev_pool=10)
+# A 4-layer, 256-wide Q-Former (FFN 512) over 16 instruction tokens (the world's instructions have at
+# most 9), its word table derived from the backbone's.
+COMPACT_QFORMER = QFormerConfig(hidden=256, n_layers=4, n_heads=4, ffn_dim=512,
+                                max_positions=64, words_from_backbone=True)
+
+SMOL = ModelConfig(name="smol", vision=COMPACT_VISION, qformer=COMPACT_QFORMER,
+                   history=HistoryConfig(max_instruction_tokens=16))
+# SmolLM2 with LMDrive's own encoder and BERT-base Q-Former (its checkpoints' keys).
+SMOL_LMDRIVE = ModelConfig(name="smol-lmdrive")
 
 TINY = ModelConfig(
     name="tiny",
@@ -311,7 +335,7 @@ LLAMA_1B = ModelConfig(
     reasoning=ReasoningConfig(n_heads=32, n_kv_heads=8, ffn_dim=8192),
 )
 
-PRESETS: dict[str, ModelConfig] = {c.name: c for c in (TINY, SMOL, LLAMA_1B)}
+PRESETS: dict[str, ModelConfig] = {c.name: c for c in (TINY, SMOL, SMOL_LMDRIVE, LLAMA_1B)}
 DEFAULT_PRESET = "smol"
 
 

@@ -18,8 +18,8 @@ VISION = TINY.vision
 NO_END_RESET = dataclasses.replace(TINY.history, end_threshold=1.1)   # untrained end head
 
 
-def _sensors(frame, seed=0):
-    return {k: torch.from_numpy(v) for k, v in preprocess(frame, np.random.default_rng(seed), VISION).items()}
+def _sensors(frame, seed=0, vision=VISION):
+    return {k: torch.from_numpy(v) for k, v in preprocess(frame, np.random.default_rng(seed), vision).items()}
 
 
 def test_visual_tokens_and_frame_tokens_shapes(tiny_model, frames):
@@ -101,7 +101,7 @@ def test_smol_one_frame(tokenizer):
     model, prov = build_model(SMOL)
     assert prov["backbone"].startswith("gguf:") and prov["vision"] == "untrained (seed 0)"
     frame = next(iter(SyntheticSource(seed=1)))
-    s = _sensors(frame)
+    s = _sensors(frame, vision=SMOL.vision)
     with torch.no_grad():
         visual = model.visual_encoder(*(s[k] for k in
                  ("front", "left", "right", "rear", "focus", "lidar", "lidar_cells", "speed")))

@@ -162,3 +162,13 @@ def test_planning_fit_takes_its_fixed_steps_and_is_deterministic():
     torch.testing.assert_close(fitted(opts)[1], w, rtol=0, atol=0)
     assert fitted(replace(opts, steps=None, epochs=2.0))[0] == 2 * 1     # one episode
     assert not torch.allclose(fitted(replace(opts, steps=8))[1], w)
+
+
+def test_the_onnx_frame_encoder_matches_pytorch(tmp_path, tiny_model, tokenizer):
+    """The feature cache's ONNX encoder (the default recipe's path, `encoder_onnx`) is
+    exported from a real preprocessed frame and checked against PyTorch."""
+    from training.features import _encoder
+    from world.source import SyntheticSource
+    frame = SyntheticSource(seed=0).frame_at(0)
+    enc = _encoder(tiny_model, tokenizer, frame, tmp_path, True, lambda m: None)
+    assert (tmp_path / "encoder" / "encoder.onnx").is_file() and enc is not None

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from edge.config import MAX_POINTS, SMOL, TINY, VISUAL_TOKENS
+from edge.config import MAX_POINTS, SMOL_LMDRIVE, TINY, VISUAL_TOKENS
 from edge.model.vision import MultiheadAttention, PositionEmbeddingSine, VisionEncoder
 from edge.weights.checkpoint import CheckpointError
 from edge.weights.vision_ckpt import load_vision_encoder
@@ -202,11 +202,18 @@ def test_unknown_key_and_diverging_duplicate_are_errors(tmp_path, enc):
 
 # Forward behaviour -------------------------------------------------------------------
 
-def test_output_shape_and_train_stays_eval(enc, base):
+def test_output_shape_and_batchnorm_trains_in_train_mode(base):
     _, out = base
     assert out.shape == (1, VISUAL_TOKENS, D) and torch.isfinite(out).all()
+    enc = make_encoder()
+    bn = next(m for m in enc.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    before = bn.running_mean.clone()
     enc.train()
-    assert not any(m.training for m in enc.modules())
+    x = sensors(seed=2, batch=2)
+    run(enc, x)                                  # a train-mode pass updates the statistics
+    assert not torch.equal(bn.running_mean, before)
+    enc.eval()
+    torch.testing.assert_close(run(enc, x), run(enc, x))
 
 
 def test_batch_rows_are_independent(enc):
@@ -364,9 +371,9 @@ def test_smol_encoder_size_and_forward():
     """MODEL_SPEC: about 31 M parameters (derived). ResNet-50d trunk 23.53 M, proj 0.52 M,
     LiDAR 1.13 M, encoder 1.32 M, decoder 4.74 M."""
     torch.manual_seed(0)
-    enc = VisionEncoder(SMOL.vision)
+    enc = VisionEncoder(SMOL_LMDRIVE.vision)
     n = sum(p.numel() for p in enc.parameters())
     print(f"smol vision encoder parameters: {n:,}")
     assert 30.5e6 < n < 32.0e6
     out = run(enc, sensors(seed=5, n_valid=30000))
-    assert out.shape == (1, VISUAL_TOKENS, SMOL.vision.d_model) and torch.isfinite(out).all()
+    assert out.shape == (1, VISUAL_TOKENS, SMOL_LMDRIVE.vision.d_model) and torch.isfinite(out).all()

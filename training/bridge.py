@@ -118,6 +118,7 @@ def fit_bridge(model: DSDrive, drives: list[DriveSamples], opts: BridgeFitOption
     sched = Schedule(optim, total, opts.warmup, opts.time_budget_s, probe=5)
     history, stop = [], False
     model.train()
+    model.visual_encoder.eval()                 # frozen (its BatchNorm keeps its statistics)
     while not stop:
         ep = eps[rng.integers(len(eps))]
         drive = drives[ep.drive]

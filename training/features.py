@@ -55,13 +55,20 @@ class DriveSpec:
         return f"replay-{Path(self.arg).name}-{digest}"
 
 
+MAX_SEEDS = 10_000           # seeds one source may name (each is a drive to render)
+
+
 def parse_seeds(text: str) -> list[int]:
-    """'0-39' | '3' | '0,2,5-7' -> seeds (ValueError on anything else)."""
+    """'0-39' | '3' | '0,2,5-7' -> seeds (ValueError on anything else, or on more than
+    MAX_SEEDS, checked before any list is made)."""
     seeds: list[int] = []
     for part in text.split(","):
         lo, sep, hi = part.strip().partition("-")
-        if not lo.isdigit() or (sep and not hi.isdigit()):
+        if not lo.isdigit() or (sep and not hi.isdigit()) or len(lo) > 19 or len(hi) > 19:
             raise ValueError(f"bad seeds {text!r}: use N, N-M or a comma list of them")
+        count = int(hi) - int(lo) + 1 if sep else 1
+        if count < 1 or len(seeds) + count > MAX_SEEDS:
+            raise ValueError(f"bad seeds {text!r}: a range of 1 to {MAX_SEEDS} seeds in all")
         seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
     return seeds
 
@@ -255,7 +262,7 @@ def _encoder(model, tokenizer, frame, cache: Path, use_onnx: bool, log) -> Frame
         t0 = time.perf_counter()
         ids, mask = pad_instruction(tokenizer.encode(frame.instruction),
                                     model.cfg.history.max_instruction_tokens)
-        example = {**preprocess(frame, np.random.default_rng(0)),
+        example = {**preprocess(frame, np.random.default_rng(0), model.cfg.vision),
                    "instruction_ids": ids, "instruction_mask": mask}
         export_encoder(model, path, example)
         enc = FrameEncoder(model, path / "encoder.onnx")

@@ -229,6 +229,7 @@ def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: Fi
     others = torch.nonzero(others)[:, 0]
     norm = input_norm(data.hidden)
     model.train()
+    model.visual_encoder.eval()                 # frozen (its BatchNorm keeps its statistics)
     batches = data.batches(rng, opts.batch)
     sched = Schedule(optim, opts.steps, opts.warmup, opts.time_budget_s, probe=3)
     history, stop = [], False

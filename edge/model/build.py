@@ -27,6 +27,8 @@ class WeightSources:
                                    # or a .safetensors in its key names with any of those
                                    # parts (+ reasoning_head), e.g. `dsdrive-edge train`'s
     reasoning: str | None = None   # .safetensors with `reasoning_head.*` keys
+    perception: str | None = None  # .safetensors of `train --stage perception`: the trained
+                                   # visual_encoder, ln_vision, Qformer, query_tokens
 
     @staticmethod
     def parse(items: list[str]) -> "WeightSources":
@@ -41,9 +43,27 @@ class WeightSources:
         return WeightSources(**kw)
 
 
+SMOL_BACKBONE_PRESETS = ("smol", "smol-lmdrive")
+WORDS_SEED = 1234            # the seeded projection of derive_qformer_words
+
+
 def default_weights(cfg: ModelConfig) -> WeightSources:
-    """The embedded default: SmolLM2's real backbone for `smol`, nothing for other presets."""
-    return WeightSources(backbone=SMOLLM2) if cfg.name == "smol" else WeightSources()
+    """The embedded default: SmolLM2's real backbone for the smol presets, nothing for
+    other presets."""
+    return WeightSources(backbone=SMOLLM2) if cfg.name in SMOL_BACKBONE_PRESETS else WeightSources()
+
+
+def derive_qformer_words(model: DSDrive) -> None:
+    """For qformer.words_from_backbone: the Q-Former's word table = the backbone's token
+    table [V, D] @ P [D, H], P a fixed N(0, 1/D) matrix (seed WORDS_SEED), frozen. Each
+    instruction token keeps its backbone embedding's geometry in H dimensions."""
+    emb = model.llm_model.embed_tokens.weight                            # (V, D)
+    g = torch.Generator().manual_seed(WORDS_SEED)
+    proj = torch.randn(emb.shape[1], model.cfg.qformer.hidden, generator=g) / emb.shape[1] ** 0.5
+    words = model.Qformer.bert.embeddings.word_embeddings
+    with torch.no_grad():
+        words.weight.copy_(emb.detach().float() @ proj)
+    words.weight.requires_grad_(False)
 
 
 def _load_backbone(model: DSDrive, src: str) -> str:
@@ -120,6 +140,36 @@ def _load_lmdrive(model: DSDrive, src: str) -> str | dict[str, str]:
     return f"lmdrive:{Path(src).name}"
 
 
+PERCEPTION_PARTS = ("visual_encoder", "ln_vision", "Qformer", "query_tokens")
+
+
+def _load_perception(model: DSDrive, src: str) -> str:
+    """The perception stage's parts from a safetensors in DSDrive key names (strict: every
+    key of those parts but a derived word table, nothing else)."""
+    from safetensors import safe_open
+    from edge.weights.safe import read_safetensors
+    state = read_safetensors(src)
+    extra = [k for k in state if k.split(".")[0] not in PERCEPTION_PARTS]
+    if extra:
+        raise CheckpointError(f"{src}: unexpected key {extra[0]!r} (a perception checkpoint "
+                              f"holds {', '.join(PERCEPTION_PARTS)})")
+    derived = ("Qformer.bert.embeddings.word_embeddings.weight",) \
+        if model.cfg.qformer.words_from_backbone else ()
+    want = {k for k in model.state_dict() if k.split(".")[0] in PERCEPTION_PARTS
+            and k not in derived and not k.endswith("position_ids")}
+    missing = sorted(want - set(state))
+    if missing:
+        raise CheckpointError(f"{src}: missing key {missing[0]!r}")
+    _load_query_tokens(model, state, src)
+    own = model.state_dict()                    # the derived and fixed buffers stay as built
+    full = {**{k: own[k] for k in own if k in derived or k.endswith("position_ids")}, **state}
+    for part in PERCEPTION_PARTS[:3]:
+        load_into(getattr(model, part), full, src, prefix=part + ".", strict=True)
+    with safe_open(src, "pt") as f:
+        meta = f.metadata() or {}
+    return f"safetensors:{Path(src).name}" + (f", trained on {meta['data']}" if meta.get("data") else "")
+
+
 def _load_reasoning(model: DSDrive, src: str) -> str:
     from edge.weights.safe import read_safetensors
     load_into(model.reasoning_head, read_safetensors(src), src, prefix="reasoning_head.")
@@ -134,6 +184,10 @@ def build_model(cfg: ModelConfig, weights: WeightSources | None = None) -> tuple
     prov = {p: UNTRAINED for p in ("vision", "qformer_and_heads", "backbone", "reasoning")}
     if weights.backbone:
         prov["backbone"] = _load_backbone(model, weights.backbone)
+    if cfg.qformer.words_from_backbone:
+        derive_qformer_words(model)
+    if weights.perception:
+        prov["vision"] = _load_perception(model, weights.perception)
     if weights.vision:
         from edge.weights.vision_ckpt import load_vision_encoder
         load_vision_encoder(model.visual_encoder, weights.vision)

@@ -5,8 +5,9 @@ Follows opendilab/LMDrive vision_encoder/timm/models/memfuser.py; module names m
 its training-only heads, which are not built here). Tensors are batch-first inside
 ([B, L, C]); LMDrive is sequence-first, the arithmetic is the same.
 
-Dropout is off and BatchNorm uses its running statistics: like LMDrive's frozen encoder
-(`disabled_train`), `.train()` leaves this module in eval mode.
+Dropout is off. BatchNorm trains in train mode (the perception stage, training/perception.py)
+and uses its running statistics in eval mode, as everywhere else (the encoder is frozen
+after that stage, as LMDrive's `disabled_train` keeps it).
 """
 from __future__ import annotations
 
@@ -222,9 +223,6 @@ class VisionEncoder(nn.Module):
             nn.init.uniform_(p)                                # LMDrive reset_parameters
         self.eval()
 
-    def train(self, mode: bool = True) -> "VisionEncoder":
-        return super().train(False)                            # frozen: always eval
-
     def grid_pos(self, h: int, w: int, device: torch.device) -> torch.Tensor:
         """Sine encoding [1, C, h, w] of an h x w token grid (precomputed for the sensor sizes)."""
         for pos in (self.pos_front, self.pos_side):
@@ -248,7 +246,21 @@ class VisionEncoder(nn.Module):
         return torch.cat(out, 1)
 
     def forward(self, front, left, right, rear, focus, lidar, lidar_cells, speed):
-        b = front.shape[0]
+        return self.pool(self.decode(front, left, right, rear, focus, lidar, lidar_cells, speed))
+
+    def pool(self, hs: torch.Tensor) -> torch.Tensor:
+        """decode()'s queries [B, s*s + 6, C] -> the 106 visual tokens [B, 106, C]."""
+        b, s = hs.shape[0], self.cfg.bev_size
+        n_bev = s * s
+        k = s // self.cfg.bev_pool
+        grid = hs[:, :n_bev].transpose(1, 2).reshape(b, -1, s, s)
+        pooled = F.avg_pool2d(grid, k).flatten(2).transpose(1, 2)         # [B, 100, C]
+        return torch.cat([pooled, hs[:, n_bev:n_bev + N_EXTRA_QUERIES]], 1)   # [B, 106, C]
+
+    def decode(self, front, left, right, rear, focus, lidar, lidar_cells, speed):
+        """The decoder's outputs before pooling [B, s*s + 6, C]: the BEV queries (row-major
+        in the cropped grid, row 0 the farthest ahead) then the light and the 5 waypoint
+        queries. The perception stage's heads read these (training/perception.py)."""
         # Memory order as LMDrive: front, left, right, focus, rear; each h*w tokens + global.
         memory = torch.cat([self.view_tokens(front, (0,)),
                             self.view_tokens(torch.cat([left, right, focus, rear]), (1, 2, 3, 4))],
@@ -262,9 +274,4 @@ class VisionEncoder(nn.Module):
         queries = self.query_embed.transpose(0, 1) + self.velocity_fc(speed)[:, None, :]  # [B,6,C]
         tgt = torch.cat([bev, queries], 1)                                # [B, 2506, C]
         query_pos = torch.cat([bev_pos, self.query_pos_embed.transpose(1, 2)], 1)
-        hs = self.decoder(tgt, memory, query_pos)                         # [B, 2506, C]
-        n_bev = s * s
-        k = s // self.cfg.bev_pool
-        grid = hs[:, :n_bev].transpose(1, 2).reshape(b, -1, s, s)
-        pooled = F.avg_pool2d(grid, k).flatten(2).transpose(1, 2)         # [B, 100, C]
-        return torch.cat([pooled, hs[:, n_bev:n_bev + N_EXTRA_QUERIES]], 1)   # [B, 106, C]
+        return self.decoder(tgt, memory, query_pos)                       # [B, 2506, C]

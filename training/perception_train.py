@@ -1,0 +1,93 @@
+"""`dsdrive-edge train --stage perception`: render the drives once into caches, train the
+perception parts (training/perception.py), write them as safetensors and a report.
+
+The caches live under $DSDRIVE_EDGE_HOME/training/perception/<spec> and are reused; the
+fit checkpoints beside the output (FILE.ckpt) every 200 steps, so an interrupted run
+resumes where it stopped when given the same options.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from training.perception import PerceptionOptions, fit, perception_state
+from training.perception_data import CacheSpec, build_cache
+
+FORMAT = "dsdrive-edge-perception-v1"
+
+
+@dataclass
+class PerceptionTrainOptions:
+    preset: str = "smol"
+    seeds: tuple[int, ...] = tuple(range(10, 40))
+    holdout: tuple[int, ...] = tuple(range(1000, 1004))
+    frames: int = 800                 # a training drive's frames (10 Hz)
+    holdout_frames: int = 600
+    stride: int = 4                   # frames between samples
+    out: Path = Path("perception.safetensors")
+    fit: PerceptionOptions = field(default_factory=PerceptionOptions)
+    threads: int = 2
+    workers: int = 2                  # processes rendering the caches
+
+
+def cache_root(spec: CacheSpec) -> Path:
+    from edge.paths import home
+    key = hashlib.sha256(json.dumps(asdict(spec), sort_keys=True).encode()).hexdigest()[:12]
+    return home() / "training" / "perception" / f"{spec.preset}-{key}"
+
+
+def train_perception(opts: PerceptionTrainOptions, log: Callable[[str], None] = print,
+                     status: Callable[[str], None] = lambda m: None) -> dict:
+    """Caches, fit, checkpoint at opts.out (+ .json report); returns the report."""
+    from edge.config import get_preset
+    from edge.model.build import build_model
+    from training.train import check_output, report_path_for
+    cfg = get_preset(opts.preset)
+    check_output(opts.out)
+    torch.set_num_threads(opts.threads)
+    t0 = time.perf_counter()
+    caches = {}
+    for name, seeds, frames in (("train", opts.seeds, opts.frames),
+                                ("holdout", opts.holdout, opts.holdout_frames)):
+        spec = CacheSpec(seeds=tuple(seeds), frames=frames, stride=opts.stride, preset=cfg.name)
+        root = cache_root(spec)
+        log(f"perception: {name} frames of seeds {seeds[0]}-{seeds[-1]} -> {root}")
+        caches[name] = build_cache(root, spec, cfg, opts.workers,
+                                   lambda d, n, w=name: status(f"rendering {w}: seed {d}/{n}"))
+    log(f"perception: {len(caches['train'])} training and {len(caches['holdout'])} held-out "
+        f"samples ({time.perf_counter() - t0:.0f} s)")
+    model, _ = build_model(cfg)
+    ckpt = opts.out.with_suffix(".ckpt")
+
+    def progress(step, total, losses):
+        status(f"step {step}/{total}: loss {losses['total']:.3f} (det {losses['det']:.3f}, "
+               f"waypoints {losses['waypoints']:.2f}, probe {losses['probe_waypoints']:.2f})")
+
+    heads, report = fit(model, caches["train"], opts.fit, ckpt, caches["holdout"], progress, log)
+    state = perception_state(model)
+    from safetensors.torch import save_file
+    from training.train import CHECKPOINT_FORMAT
+    meta = {"format": CHECKPOINT_FORMAT, "stage": "perception", "preset": cfg.name,
+            "data": f"synthetic seeds {opts.seeds[0]}-{opts.seeds[-1]}, {opts.frames} frames "
+                    f"every {opts.stride}", "steps": str(report["steps"])}
+    tmp = opts.out.with_name(opts.out.name + ".part")
+    save_file(state, str(tmp), metadata=meta)
+    os.replace(tmp, opts.out)
+    report = {"format": CHECKPOINT_FORMAT + "-report", "stage": "perception",
+              "preset": cfg.name, "train_seeds": list(opts.seeds),
+              "holdout_seeds": list(opts.holdout), "frames": opts.frames,
+              "stride": opts.stride, "samples": {k: len(c) for k, c in caches.items()},
+              "host": platform.processor() or platform.machine(),
+              "seconds_total": round(time.perf_counter() - t0, 1), **report}
+    rep = report_path_for(opts.out)
+    rep.with_name(rep.name + ".part").write_text(json.dumps(report, indent=1))
+    os.replace(rep.with_name(rep.name + ".part"), rep)
+    return report
