@@ -228,9 +228,18 @@ def _with_heads(opts, path: Path):
 
 def _trained_heads(args, opts):
     """(opts, needs_training): with the default trained heads when they apply (no
-    --weights, --heads trained, a preset with a recipe), else opts unchanged."""
+    --weights, --heads trained: the heads the repository ships for the preset, else its
+    recipe's, trained once per home), with seeded heads for --heads seeded, else opts
+    unchanged."""
+    from dataclasses import replace
+    from edge.config import get_preset
+    from edge.model.build import default_weights, shipped_weights
     from training.default import RECIPES, default_heads_path, recipe_key, stored_recipe
-    if args.weights or args.heads != "trained" or opts.preset not in RECIPES:
+    if not args.weights and args.heads == "seeded":
+        w = replace(default_weights(get_preset(opts.preset)), lmdrive=None)
+        return replace(opts, weights=w), False
+    if args.weights or args.heads != "trained" or "lmdrive" in shipped_weights(opts.preset) \
+            or opts.preset not in RECIPES:
         return opts, False
     path = default_heads_path(opts.preset)
     ready = stored_recipe(path) == recipe_key(RECIPES[opts.preset])

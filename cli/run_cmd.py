@@ -1,6 +1,6 @@
 """`dsdrive-edge run`: the real-time loop on a bundle, with a live status line. No torch.
 
-Exit codes: 0 ok (also after SIGINT / Ctrl-C or SIGTERM: the tick in progress completes,
+Exit codes: 0 ok (also after SIGINT / Ctrl-C, SIGTERM or SIGHUP: the tick in progress completes,
 then the summary), 2 a usage, profile, bundle, source or memory-budget error (one line, no
 traceback), 1 a failure while running.
 
@@ -221,11 +221,13 @@ def check_log_path(log: str, bundle_dir: Path) -> str | None:
 
 
 class SignalStop:
-    """SIGINT and SIGTERM end the loop cleanly: the tick in progress completes (its control
+    """SIGINT, SIGTERM and SIGHUP end the loop cleanly: the tick in progress completes (its control
     published, its log line written), then the summary, exit 0. A second signal stops at
     once (KeyboardInterrupt). Installed only from the main thread."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    # SIGHUP (the terminal closed) as SIGTERM: the summary and a whole log, exit 0
+    SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None))
+                    if s is not None)
 
     def __init__(self):
         self.why: str | None = None

@@ -105,3 +105,48 @@ def read_buffer(path: str | os.PathLike, max_bytes: int | None = None) -> bytear
             done += n
         view.release()
         return buf
+
+
+class AtomicFile:
+    """A file written whole or not at all: a temporary created exclusively in the
+    destination's folder (O_EXCL, never through a link someone placed there), renamed over
+    the destination on success, removed on any failure (a full disk, `ulimit -f`, a
+    signal's exception). `path` names the temporary, for writers that take a path.
+
+        with AtomicFile(out) as tmp:
+            save_file(state, str(tmp.path))
+    """
+
+    def __init__(self, dest: str | os.PathLike):
+        self.dest = Path(dest)
+        self.path: Path | None = None
+
+    def __enter__(self) -> "AtomicFile":
+        import tempfile
+        fd, name = tempfile.mkstemp(prefix=f".{self.dest.name}.", suffix=".part",
+                                    dir=self.dest.parent if str(self.dest.parent) else ".")
+        os.close(fd)
+        self.path = Path(name)
+        return self
+
+    def write_bytes(self, data: bytes) -> None:
+        with open(self.path, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            os.replace(self.path, self.dest)
+        else:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+        return False
+
+
+def write_atomic(dest: str | os.PathLike, data: bytes | str) -> None:
+    """dest's whole content, atomically (AtomicFile)."""
+    with AtomicFile(dest) as tmp:
+        tmp.write_bytes(data.encode() if isinstance(data, str) else data)

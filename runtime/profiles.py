@@ -66,6 +66,7 @@ class Device:
     cpu_name: str
     arch: str                 # platform.machine() of the device: "aarch64", "x86_64"
     tegra: bool               # a Jetson (has /etc/nv_tegra_release)
+    isa: str = "neon"         # the device's SIMD class (ISA_CLASSES), from /proc/cpuinfo
 
     def peak_ops_per_s(self, precision: str) -> float:
         """Dense peak, ops/s, that onnxruntime's providers can reach at `precision`.
@@ -190,6 +191,16 @@ def _arch(v):
     return None if v in ("aarch64", "x86_64") else "must be aarch64 or x86_64"
 
 
+# SIMD classes, slowest first per architecture: what decides which kernels a host runs.
+# x86: avx2 (AVX2 + FMA, no AVX-512), avx512 (AVX-512 with VNNI and BF16), amx (Intel AMX
+# tiles: int8 and bf16 matrix units); arm: neon. A host with less than avx2 is "baseline".
+ISA_CLASSES = ("baseline", "avx2", "avx512", "amx", "neon")
+
+
+def _isa(v):
+    return None if v in ISA_CLASSES else f"must be one of {', '.join(ISA_CLASSES)}"
+
+
 def _providers(v):
     if not v:
         return "must list at least one provider"
@@ -220,6 +231,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, Check | None]]] = {
         "cpu_name": ("str", _non_empty),
         "arch": ("str", _arch),
         "tegra": ("bool", None),
+        "isa": ("str", _isa),
     },
     "runtime": {
         "providers": ("str_list", _providers),
@@ -392,6 +404,32 @@ def list_profiles() -> list[str]:
     return sorted(p.name[:-len(".toml")] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
+MAX_PROFILE_BYTES = 1 << 16        # a profile is ~3 KB
+MAX_TOML_DEPTH = 8                 # tables in tables: a profile has 3 levels
+
+
+def _depth(text: bytes) -> int:
+    """The deepest bracket / brace nesting of a TOML text (inline tables and arrays),
+    counted before parsing so that a deeply nested file cannot exhaust the parser.
+    Strings and comments are skipped."""
+    depth = best = 0
+    for line in text.decode("utf-8", "replace").splitlines():
+        quote = None
+        for ch in line:
+            if quote:
+                quote = None if ch == quote else quote
+            elif ch in "\"'":
+                quote = ch
+            elif ch == "#":
+                break
+            elif ch in "[{":
+                depth += 1
+                best = max(best, depth)
+            elif ch in "]}":
+                depth -= 1
+    return best
+
+
 def load_profile(name_or_path: str) -> Profile:
     """Load and validate a profile: a shipped name (`orin`) or a path to a .toml file.
 
@@ -401,10 +439,13 @@ def load_profile(name_or_path: str) -> Profile:
     if _is_path(name_or_path):
         path = Path(name_or_path)
         where, name = str(path), path.stem
+        from edge.files import FileRefused, read_bytes
         try:
-            text = path.read_bytes()
+            text = read_bytes(path, MAX_PROFILE_BYTES)   # a regular file, at once (no FIFO wait)
         except FileNotFoundError:
             raise ProfileError(f"{where}: no such profile file") from None
+        except FileRefused as e:
+            raise ProfileError(f"{where}: cannot read profile: {e}") from None
         except OSError as e:
             raise ProfileError(f"{where}: cannot read profile: {e.strerror or e}") from None
     else:
@@ -415,6 +456,8 @@ def load_profile(name_or_path: str) -> Profile:
         where, name = f"profiles/{name_or_path}.toml", name_or_path
         text = res.read_bytes()
         path = res
+    if _depth(text) > MAX_TOML_DEPTH:
+        raise ProfileError(f"{where}: nested deeper than {MAX_TOML_DEPTH} levels")
     try:
         data = tomllib.loads(text.decode("utf-8"))
     except UnicodeDecodeError:
@@ -432,6 +475,30 @@ class HostFingerprint:
     cpu_count: int     # CPUs present (online or not: nvpmodel takes Jetson cores offline)
     tegra: bool        # /etc/nv_tegra_release exists
     memory_gb: float   # MemTotal, GiB
+    isa: str = "baseline"   # ISA_CLASSES, from the CPU flags (isa_class)
+
+
+def isa_class(flags: set[str], machine: str) -> str:
+    """The SIMD class of a CPU from its /proc/cpuinfo flags (ISA_CLASSES)."""
+    if machine not in ("x86_64", "AMD64"):
+        return "neon"
+    if {"amx_tile", "amx_int8"} <= flags:
+        return "amx"
+    if {"avx512f", "avx512_vnni"} <= flags:
+        return "avx512"
+    return "avx2" if {"avx2", "fma"} <= flags else "baseline"
+
+
+def cpu_flags() -> set[str]:
+    """This host's CPU flags (the first 'flags' line of /proc/cpuinfo; empty elsewhere)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
 
 
 def _cpus_present() -> int:
@@ -451,13 +518,16 @@ def host_fingerprint() -> HostFingerprint:
     import psutil
     return HostFingerprint(machine=platform.machine(), cpu_count=_cpus_present(),
                            tegra=Path("/etc/nv_tegra_release").exists(),
-                           memory_gb=psutil.virtual_memory().total / 2**30)
+                           memory_gb=psutil.virtual_memory().total / 2**30,
+                           isa=isa_class(cpu_flags(), platform.machine()))
 
 
 def host_matches(profile: Profile, host: HostFingerprint | None = None) -> bool:
     """Is this host the profile's device, so that times measured here are verified?
 
-    Compares the machine architecture, the Jetson marker and the CPU count. For Jetson
+    Compares the machine architecture, the Jetson marker, the CPU count and, for a
+    non-Jetson profile, the SIMD class (device.isa: an AVX2-only host is not an AMX one,
+    whatever its core count). For Jetson
     profiles the memory must also be within 25% of device.memory_gb (MemTotal is below the
     module's size by the carve-outs), which tells AGX Orin 64GB, Orin NX 16GB and Orin
     Nano 8GB apart; Orin NX 8GB and Orin Nano 8GB (both 6 cores, 8 GB) cannot be told
@@ -468,6 +538,8 @@ def host_matches(profile: Profile, host: HostFingerprint | None = None) -> bool:
     d = profile.device
     if h.machine != d.arch or h.tegra != d.tegra or h.cpu_count != d.cpu_cores:
         return False
+    if not d.tegra and h.isa != d.isa:
+        return False                      # another SIMD class: another device's speed
     return not d.tegra or abs(h.memory_gb - d.memory_gb) <= 0.25 * d.memory_gb
 
 
@@ -485,12 +557,14 @@ def auto_profile(host: HostFingerprint | None = None) -> tuple[Profile, str]:
     architecture with no shipped profile is a ProfileError.
     """
     h = host or host_fingerprint()
-    seen = f"{h.machine}, {h.cpu_count} CPUs, {h.memory_gb:.0f} GiB" + (", Jetson" if h.tegra else "")
+    seen = (f"{h.machine}, {h.cpu_count} CPUs, {h.isa}, {h.memory_gb:.0f} GiB"
+            + (", Jetson" if h.tegra else ""))
     for name in list_profiles():
         p = load_profile(name)
         if host_matches(p, h):
             return p, (f"profile auto: {name} ({p.device.name}): this host ({seen}) matches its "
-                       f"architecture, CPU count{' and memory' if p.device.tegra else ''}")
+                       f"architecture, CPU count and "
+                       f"{'memory' if p.device.tegra else 'SIMD class'}")
     name = FALLBACK_BY_ARCH.get(h.machine)
     if name is None:
         raise ProfileError(f"profile auto: no shipped profile for this host ({seen}); name one "

@@ -40,7 +40,7 @@ ROWS = {
     "malformed TOML (bare word value)":
         (lambda t: _edit(t, "tick_hz", "fast"), ["malformed TOML"]),
     "not UTF-8":
-        (lambda t: t.replace("# A 2-core", "# \xff 2-core"), ["not UTF-8 text"]),
+        (lambda t: t.replace("# The slowest", "# \xff slowest"), ["not UTF-8 text"]),
     "a missing field":
         (lambda t: _edit(t, "tick_hz", None), ["missing loop.tick_hz"]),
     "a missing table":

@@ -9,7 +9,8 @@ import pytest
 from runtime.profiles import (HostFingerprint, ProfileError, host_matches, list_profiles,
                               load_profile)
 
-SHIPPED = ["cpu-2core", "orin", "orin-nano-8gb", "orin-nx-16gb"]
+SHIPPED = ["cpu-2core", "cpu-2core-amx", "cpu-2core-avx512", "orin", "orin-nano-8gb",
+           "orin-nx-16gb"]
 ORIN_TEXT = (Path(__file__).resolve().parents[1] / "profiles" / "orin.toml").read_text()
 
 
@@ -97,7 +98,7 @@ def test_deadline_equal_to_period_is_allowed(tmp_path):
 
 
 def test_unknown_name_and_missing_file():
-    with pytest.raises(ProfileError, match=r"unknown profile 'xavier'; known: cpu-2core, orin"):
+    with pytest.raises(ProfileError, match=r"unknown profile 'xavier'; known: cpu-2core, cpu-2core-amx, "):
         load_profile("xavier")
     with pytest.raises(ProfileError, match="no such profile file"):
         load_profile("/nonexistent/dir/p.toml")
@@ -105,23 +106,39 @@ def test_unknown_name_and_missing_file():
 
 def test_host_matches():
     orin, cpu = load_profile("orin"), load_profile("cpu-2core")
-    ci = HostFingerprint(machine="x86_64", cpu_count=2, tegra=False, memory_gb=23.5)
-    agx = HostFingerprint(machine="aarch64", cpu_count=12, tegra=True, memory_gb=61.4)
+    ci = HostFingerprint(machine="x86_64", cpu_count=2, tegra=False, memory_gb=23.5, isa="avx2")
+    agx = HostFingerprint(machine="aarch64", cpu_count=12, tegra=True, memory_gb=61.4, isa="neon")
     assert host_matches(cpu, ci) and not host_matches(orin, ci)
     assert host_matches(orin, agx) and not host_matches(cpu, agx)
     assert not host_matches(load_profile("orin-nano-8gb"), agx)
-    assert not host_matches(cpu, HostFingerprint("x86_64", 4, False, 23.5))
+    assert not host_matches(cpu, HostFingerprint("x86_64", 4, False, 23.5, "avx2"))
+    amx = HostFingerprint("x86_64", 2, False, 23.5, "amx")       # same cores, faster class
+    assert not host_matches(cpu, amx) and host_matches(load_profile("cpu-2core-amx"), amx)
     assert not host_matches(orin, HostFingerprint("aarch64", 12, True, 30.0))   # AGX Orin 32GB
     assert isinstance(host_matches(cpu), bool)            # the real host, whatever it is
 
 
 def test_profile_auto_picks_the_matching_device_and_says_why():
     from runtime.profiles import HostFingerprint, ProfileError, auto_profile
-    p, why = auto_profile(HostFingerprint("x86_64", 2, False, 23.5))
-    assert p.name == "cpu-2core" and "matches" in why
-    p, why = auto_profile(HostFingerprint("aarch64", 12, True, 61.4))   # AGX Orin 64GB MemTotal
+    p, why = auto_profile(HostFingerprint("x86_64", 2, False, 23.5, "avx2"))
+    assert p.name == "cpu-2core" and "matches" in why and "SIMD class" in why
+    for isa, name in (("avx512", "cpu-2core-avx512"), ("amx", "cpu-2core-amx")):
+        assert auto_profile(HostFingerprint("x86_64", 2, False, 23.5, isa))[0].name == name
+    p, why = auto_profile(HostFingerprint("aarch64", 12, True, 61.4, "neon"))   # AGX Orin 64GB
     assert p.name == "orin" and "memory" in why
     p, why = auto_profile(HostFingerprint("x86_64", 16, False, 64.0))
     assert p.name == "cpu-2core" and "nearest" in why and "16 CPUs" in why
     with pytest.raises(ProfileError, match="no shipped profile"):
         auto_profile(HostFingerprint("riscv64", 4, False, 8.0))
+
+
+@pytest.mark.parametrize("flags, machine, isa", [
+    ({"avx2", "fma", "sse4_2"}, "x86_64", "avx2"),
+    ({"avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16"}, "x86_64", "avx512"),
+    ({"avx2", "fma", "avx512f", "avx512_vnni", "amx_tile", "amx_int8", "amx_bf16"}, "x86_64", "amx"),
+    ({"sse4_2"}, "x86_64", "baseline"),
+    ({"asimd"}, "aarch64", "neon"),
+])
+def test_isa_class_from_cpu_flags(flags, machine, isa):
+    from runtime.profiles import isa_class
+    assert isa_class(flags, machine) == isa

@@ -90,7 +90,7 @@ def test_roofline_memory_bound_and_precision_override():
 
 
 def test_achieved_against_peaks():
-    p = load_profile("cpu-2core")
+    p = load_profile("cpu-2core-amx")
     cost = _cost({"fp32": 0.33e12}, weight_read=10e9, activation=0)
     a = achieved(cost, 2000.0, p.device, p.projection)      # 2 s
     assert a["flops_per_s"] == pytest.approx(0.165e12)

@@ -21,20 +21,18 @@ from training.features import FEATURES_VERSION
 from training.fit import FitOptions
 from training.train import CHECKPOINT_FORMAT, TrainOptions, TrainResult, is_ours, train
 
-# smol: 8 drives of 20 s (about 500 samples, ~0.8 s of encoder each on a 2-core host), then
-# two fits of fixed step counts, so the heads (and every figure measured on them) are the
-# same on a fast host and a slow one: 3-minute time boxes fitted 456 planning and 120
-# reasoning steps on a contended host and more on a quiet one, and the int8 waypoint p99
-# moved 0.14-0.22 m between retrains. No time cap either: a cap's early step-time probe
-# shrank the reasoning fit to 107 steps on a host running a second job. The fits take ~3
-# and ~2.5 minutes on a quiet 2-core host (`train --minutes M` still caps a fit). Seeds 0
-# (what `run --source synthetic` drives) and 1 (quantize's evaluation frames) are never
-# trained on; the report's held-out seeds are 1000-1001.
+# Fixed step counts, so the heads (and every figure measured on them) are the same on a
+# fast host and a slow one (time boxes made the int8 waypoint p99 move 0.14-0.22 m between
+# retrains). Seeds 0 (what `run --source synthetic` drives), 1 (quantize's evaluation
+# frames) and 10-39 (the perception stage's) are not trained on here; held out: 1000-1003.
+# The world's drives (world/): 16 of 60 s (about 2400 samples; only the strided frames
+# are rendered and encoded, ~0.1 s each with the compact encoder), two fits of fixed step
+# counts. This recipe made the heads the repository ships (edge/model/weights/README.md).
 RECIPES: dict[str, TrainOptions] = {
-    "smol": TrainOptions(preset="smol", sources=["synthetic:2-9"],
-                         holdout=["synthetic:1000-1001"], frames=200, answers=8, threads=2,
-                         fit=FitOptions(steps=160, batch=16),
-                         bridge=BridgeFitOptions(steps=480)),
+    "smol": TrainOptions(preset="smol", sources=["synthetic:2-17"],
+                         holdout=["synthetic:1000-1003"], frames=600, answers=40, threads=2,
+                         fit=FitOptions(steps=400, batch=16),
+                         bridge=BridgeFitOptions(steps=1500)),
 }
 
 

@@ -49,13 +49,32 @@ class DriveSpec:
 
     @property
     def tag(self) -> str:
+        """The cache entry's name: of what the frames are, not where they are. Synthetic:
+        seed, frames and the world's code (world/*.py); replay: every file's name, size and
+        mtime plus the measurements' bytes (a directory replaced at the same path is new)."""
         if self.kind == "synthetic":
-            return f"synthetic-{self.arg}-n{self.frames}"
-        digest = hashlib.sha256(str(Path(self.arg).resolve()).encode()).hexdigest()[:12]
-        return f"replay-{Path(self.arg).name}-{digest}"
+            return f"synthetic-{self.arg}-n{self.frames}-w{world_digest()}"
+        h = hashlib.sha256()
+        root = Path(self.arg)
+        for p in sorted(root.rglob("*")):
+            if p.is_file():
+                st = p.stat()
+                h.update(f"{p.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}".encode())
+                if p.suffix == ".json":
+                    h.update(p.read_bytes()[:1 << 20])
+        return f"replay-{root.name}-{h.hexdigest()[:12]}"
 
 
 MAX_SEEDS = 10_000           # seeds one source may name (each is a drive to render)
+
+
+def world_digest() -> str:
+    """8 hex digits of the world's code: frames it renders differ when it changes."""
+    import world
+    h = hashlib.sha256()
+    for p in sorted(Path(world.__file__).parent.glob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:8]
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -93,14 +112,50 @@ def parse_sources(items: list[str], frames: int) -> list[DriveSpec]:
     return drives
 
 
+class _LazyFrame:
+    """A synthetic frame whose instruction, notice, speed and truth are known at once and
+    whose sensors are rendered on first use (only the strided frames ever are), and not
+    kept past that frame: a drive's frames are not all in memory at once."""
+
+    def __init__(self, src, i: int):
+        self._src, self._i, self._frame = src, i, None
+        _, self.truth, self.instruction, self.notice = src.scene_at(i)
+        self.speed = float(self.truth.speed)
+        self.timestamp = i / src.tick_hz
+
+    def render(self) -> Frame:
+        if self._frame is None:
+            self._frame = self._src.frame_at(self._i)
+        return self._frame
+
+
+class _LazyDrive:
+    """A synthetic drive's frames as a sequence, made one at a time in order (the source
+    keeps its recent frames only)."""
+
+    def __init__(self, src, n: int):
+        self.src, self.n = src, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> _LazyFrame:
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return _LazyFrame(self.src, i)
+
+    def __iter__(self):
+        return (_LazyFrame(self.src, i) for i in range(self.n))
+
+
 def read_drive(spec: DriveSpec, tick_hz: float = 10.0) -> tuple[list[Frame], np.ndarray]:
-    """The drive's frames and their ground-truth waypoints [N, 5, 2] (from the poses)."""
+    """The drive's frames (synthetic ones lazily rendered) and their ground-truth waypoints
+    [N, 5, 2] (from the poses)."""
     from world.source import ReplaySource, SourceError, SyntheticSource
     if spec.kind == "synthetic":
         src = SyntheticSource(seed=int(spec.arg), tick_hz=tick_hz)
-        frames = [src.frame_at(i) for i in range(spec.frames)]
         wps = np.stack([src.waypoints_at(i) for i in range(spec.frames)])
-        return frames, wps
+        return _LazyDrive(src, spec.frames), wps
     try:
         frames = list(ReplaySource(spec.arg, tick_hz=tick_hz))
     except SourceError as e:
@@ -131,13 +186,13 @@ class DriveSamples:
     context_len: np.ndarray | None = None   # [N] int: real rows (4, 8, ... C)
 
     def save(self, path: Path) -> None:
-        tmp = path.with_name(path.name + ".part.npz")
+        from edge.files import AtomicFile
         lists = {"instructions": self.instructions, "notices": self.notices,
                  "answers": self.answers}
-        np.savez(tmp, bridge=self.bridge, episode=self.episode, waypoints=self.waypoints,
-                 end=self.end, speed=self.speed, frame=self.frame,
-                 lists=np.array(json.dumps(lists)))
-        os.replace(tmp, path)
+        with AtomicFile(path) as tmp, open(tmp.path, "wb") as f:
+            np.savez(f, bridge=self.bridge, episode=self.episode, waypoints=self.waypoints,
+                     end=self.end, speed=self.speed, frame=self.frame,
+                     lists=np.array(json.dumps(lists)))
 
     @staticmethod
     def load(path: Path) -> "DriveSamples":
@@ -209,7 +264,8 @@ def drive_samples(model: DSDrive, tokenizer, encode: FrameEncoder, frames: list[
         hist.finish_frame(1.0 if frame.truth is not None and frame.truth.end else 0.0)
         if index % h.stride:
             continue                    # off the stride: never in the sequence past its tick
-        out["bridge"].append(encode(preprocess(frame, rng, model.cfg.vision), ids, mask).numpy())
+        real = frame if isinstance(frame, Frame) else frame.render()
+        out["bridge"].append(encode(preprocess(real, rng, model.cfg.vision), ids, mask).numpy())
         out["episode"].append(len(instructions) - 1)
         notices.append(list(hist.notice_of(index) or []))
         out["waypoints"].append(waypoints[i])
@@ -238,8 +294,13 @@ def load_samples(model: DSDrive, tokenizer, drives: list[DriveSpec], cache: Path
     for n, spec in enumerate(drives):
         path = cache / f"{spec.tag}.npz"
         if path.is_file():
-            result.append(DriveSamples.load(path))
-            continue
+            try:
+                result.append(DriveSamples.load(path))
+                continue
+            except Exception as e:        # truncated, corrupt, an older layout
+                log(f"features: cache entry {path.name} is unreadable "
+                    f"({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''}); "
+                    f"recomputing it")
         frames, wps = read_drive(spec, tick_hz=10.0)
         if encode is None:
             encode = _encoder(model, tokenizer, frames[0], cache, encoder_onnx, log)
@@ -262,7 +323,8 @@ def _encoder(model, tokenizer, frame, cache: Path, use_onnx: bool, log) -> Frame
         t0 = time.perf_counter()
         ids, mask = pad_instruction(tokenizer.encode(frame.instruction),
                                     model.cfg.history.max_instruction_tokens)
-        example = {**preprocess(frame, np.random.default_rng(0), model.cfg.vision),
+        real = frame if isinstance(frame, Frame) else frame.render()
+        example = {**preprocess(real, np.random.default_rng(0), model.cfg.vision),
                    "instruction_ids": ids, "instruction_mask": mask}
         export_encoder(model, path, example)
         enc = FrameEncoder(model, path / "encoder.onnx")

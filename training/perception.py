@@ -194,12 +194,13 @@ def fit(model, cache: PerceptionCache, opts: PerceptionOptions, checkpoint: Path
             evals.append({"step": step, **evaluate(model, heads, holdout)})
             log(f"step {step}: held out {json.dumps(evals[-1])}")
         if checkpoint is not None and (step % opts.checkpoint_every == 0 or step == opts.steps):
-            tmp = checkpoint.with_name(checkpoint.name + ".part")
-            torch.save({"opts": asdict(opts), "model": {k: v for k, v in model.state_dict().items()
-                                                        if k.split(".")[0] in PARTS},
-                        "heads": heads.state_dict(), "optim": optim.state_dict(),
-                        "step": step, "history": history, "evals": evals}, tmp)
-            tmp.replace(checkpoint)
+            from edge.files import AtomicFile
+            with AtomicFile(checkpoint) as tmp:
+                torch.save({"opts": asdict(opts),
+                            "model": {k: v for k, v in model.state_dict().items()
+                                      if k.split(".")[0] in PARTS},
+                            "heads": heads.state_dict(), "optim": optim.state_dict(),
+                            "step": step, "history": history, "evals": evals}, tmp.path)
     model.eval()
     heads.eval()
     for p in params:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.config import FRONT_SIZE, N_WAYPOINTS, SIDE_SIZE, ModelConfig
+from edge.files import write_atomic
 from edge.model.dsdrive import pad_instruction
 from edge.sensors import (_PIXEL_BIAS, _PIXEL_SCALE, VIEWS, preprocess_image,
                           preprocess_lidar)
@@ -210,7 +211,6 @@ def build_cache(root: Path, spec: CacheSpec, cfg: ModelConfig, workers: int = 2,
         for k, job in enumerate(jobs):
             _fill_seed(job)
             progress(k + 1, len(jobs))
-    (root / "meta.json.part").write_text(json.dumps(meta))
-    os.replace(root / "meta.json.part", done)
+    write_atomic(done, json.dumps(meta))
     started.unlink()
     return PerceptionCache(root)

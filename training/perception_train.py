@@ -18,6 +18,7 @@ from typing import Callable
 
 import torch
 
+from edge.files import AtomicFile, write_atomic
 from training.perception import PerceptionOptions, fit, perception_state
 from training.perception_data import CacheSpec, build_cache
 
@@ -78,9 +79,8 @@ def train_perception(opts: PerceptionTrainOptions, log: Callable[[str], None] = 
     meta = {"format": CHECKPOINT_FORMAT, "stage": "perception", "preset": cfg.name,
             "data": f"synthetic seeds {opts.seeds[0]}-{opts.seeds[-1]}, {opts.frames} frames "
                     f"every {opts.stride}", "steps": str(report["steps"])}
-    tmp = opts.out.with_name(opts.out.name + ".part")
-    save_file(state, str(tmp), metadata=meta)
-    os.replace(tmp, opts.out)
+    with AtomicFile(opts.out) as tmp:
+        save_file(state, str(tmp.path), metadata=meta)
     report = {"format": CHECKPOINT_FORMAT + "-report", "stage": "perception",
               "preset": cfg.name, "train_seeds": list(opts.seeds),
               "holdout_seeds": list(opts.holdout), "frames": opts.frames,
@@ -88,6 +88,5 @@ def train_perception(opts: PerceptionTrainOptions, log: Callable[[str], None] = 
               "host": platform.processor() or platform.machine(),
               "seconds_total": round(time.perf_counter() - t0, 1), **report}
     rep = report_path_for(opts.out)
-    rep.with_name(rep.name + ".part").write_text(json.dumps(report, indent=1))
-    os.replace(rep.with_name(rep.name + ".part"), rep)
+    write_atomic(rep, json.dumps(report, indent=1))
     return report

@@ -119,10 +119,10 @@ def save_checkpoint(model, out: Path, meta: dict) -> None:
     for part in TRAINED_PARTS:
         for k, v in getattr(model, part).state_dict().items():
             state[f"{part}.{k}"] = v.detach().contiguous().clone()
-    tmp = out.with_name(out.name + ".part")
-    save_file(state, str(tmp), metadata={"format": CHECKPOINT_FORMAT,
-                                         **{k: str(v) for k, v in meta.items()}})
-    os.replace(tmp, out)
+    from edge.files import AtomicFile
+    with AtomicFile(out) as tmp:          # created exclusively: never through a placed link
+        save_file(state, str(tmp.path), metadata={"format": CHECKPOINT_FORMAT,
+                                                  **{k: str(v) for k, v in meta.items()}})
 
 
 def _check(opts: TrainOptions):
@@ -144,13 +144,23 @@ def _check(opts: TrainOptions):
 
 def _samples(model, tokenizer, cfg, drives, log, status):
     """(training, held-out) DriveSamples lists from the frozen parts' cached features."""
-    from edge.model.build import default_weights
     from edge.paths import home
-    weights_tag = (default_weights(cfg).backbone or "seeded").replace("/", "_")
-    cache = cache_dir(home(), cfg, weights_tag)
+    cache = cache_dir(home(), cfg, frozen_tag(model))
     use_onnx = cfg.name != "tiny"
     return tuple(load_samples(model, tokenizer, d, cache, use_onnx, log, status)
                  for d in drives)
+
+
+def frozen_tag(model) -> str:
+    """16 hex digits of the frozen parts' weights (vision encoder, ln_vision, Q-Former,
+    query tokens): the feature cache is keyed by what computed it, not by a path."""
+    import hashlib
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        if k.split(".")[0] in ("visual_encoder", "ln_vision", "Qformer", "query_tokens"):
+            h.update(k.encode())
+            h.update(v.detach().float().numpy().tobytes())
+    return h.hexdigest()[:16]
 
 
 def _datasets(model, tokenizer, cfg, samples) -> tuple[Dataset, Dataset]:
@@ -209,9 +219,8 @@ def _combined(plan: dict, reason: dict, fit_opts: FitOptions) -> dict:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    from edge.files import write_atomic
+    write_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
 def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
@@ -219,13 +228,14 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
           ) -> TrainResult:
     """Fit the planning and reasoning heads of `opts.preset`; see the module docstring.
     recipe: a key stored in the checkpoint's metadata (training.default reuses on it)."""
-    from edge.model.build import build_model
+    from edge.model.build import build_model, default_weights
     from quantize.pipeline import load_tokenizer
     t_all = time.perf_counter()
     cfg, train_drives, held_drives = _check(opts)
     fit_opts = opts.fit or default_fit(cfg.name)
     torch.set_num_threads(max(1, opts.threads))
-    model, prov = build_model(cfg)
+    # the preset's default weights, the heads left seeded: a retrain starts afresh
+    model, prov = build_model(cfg, replace(default_weights(cfg), lmdrive=None))
     tokenizer = load_tokenizer(None, cfg)
     t0 = time.perf_counter()
     train_s, held_s = _samples(model, tokenizer, cfg, (train_drives, held_drives), log, status)

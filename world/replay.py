@@ -176,6 +176,16 @@ class ReplaySource:
         for key in ("speed", "instruction"):
             if key not in m:
                 raise SourceError(f"{path}: missing key {key!r}")
+        speed, ts = m["speed"], m.get("timestamp")
+        for key, v in (("speed", speed), ("timestamp", ts)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not math.isfinite(v)):
+                raise SourceError(f"{path}: field {key!r} must be a finite number (m/s, s), "
+                                  f"got {v!r:.40}")
+        for key in ("instruction", "notice"):
+            if m.get(key) is not None and not isinstance(m[key], str):
+                raise SourceError(f"{path}: field {key!r} must be a string, got "
+                                  f"{type(m[key]).__name__}")
         return m
 
     def frame_at(self, k: int) -> Frame:
@@ -183,14 +193,25 @@ class ReplaySource:
         n = self.frame_numbers[k]
         m = self._measurements(n)
         images = {cam: _load_image(self._files[cam][n], CAMERA_SHAPES[cam]) for cam in CAMERA_DIRS}
+        for cam, img in images.items():
+            if img.shape != CAMERA_SHAPES[cam] or img.dtype != np.uint8:
+                raise SourceError(f"{self._files[cam][n]}: {cam} camera is {img.dtype} "
+                                  f"{list(img.shape)}, expected uint8 {list(CAMERA_SHAPES[cam])}")
         lidar = _load_npy(self._files["lidar"][n])
+        if lidar.ndim != 2 or lidar.shape[1] < 4 or not np.issubdtype(lidar.dtype, np.number):
+            raise SourceError(f"{self._files['lidar'][n]}: lidar is {lidar.dtype} "
+                              f"{list(lidar.shape)}, expected float [N, >=4]")
         if np.issubdtype(lidar.dtype, np.floating):
             lidar = lidar.astype(np.float32, copy=False)
         ts = m.get("timestamp")
-        return Frame(**images, lidar=lidar, speed=m["speed"], instruction=m["instruction"],
+        try:
+            truth = DriveTruth.from_measurements(m)
+        except ValueError as e:
+            raise SourceError(f"{self._files['measurements'][n]}: {e}") from None
+        return Frame(**images, lidar=lidar, speed=float(m["speed"]), instruction=m["instruction"],
                      notice=m.get("notice") or None,
                      timestamp=float(ts) if ts is not None else n / self.tick_hz,
-                     truth=DriveTruth.from_measurements(m))
+                     truth=truth)
 
     def next_frame(self) -> Frame:
         """The next frame; StopIteration after the last."""

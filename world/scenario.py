@@ -24,6 +24,7 @@ from world.traffic import IDM_B, Cars, idm_accel, leader_gap, light_gap
 END_TAIL = 10                # frames with end = True after an episode completes
 EPISODE_MAX_S = 60.0
 LANE_CHANGE_S = 4.0          # s for one lane change (cosine lateral profile)
+LANE_RETURN_S = 1.0          # s: the expert's time constant back to the lane's centre
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.8, 1.9, 1.5     # m (LMDrive's Lincoln MKZ class)
 WHEELBASE = 2.9              # m
 MAX_STEER_RAD = 0.7          # wheel angle at steer = 1
@@ -63,6 +64,7 @@ class Episode:
     start_t: float
     start_frame: int
     v0: float
+    start_lane: int = 1
     lead: int | None = None     # the scripted lead car's id
     light: Light | None = None
     target_lane: int | None = None
@@ -108,7 +110,7 @@ class World:
                 else kinds[int(r < 0.675)])
         texts = INSTRUCTIONS[KIND_TEXT[kind]]
         ep = Episode(kind, texts[int(rng.integers(len(texts)))], self.t, self.frame,
-                     v0=float(rng.uniform(7.0, 13.0)))
+                     v0=float(rng.uniform(7.0, 13.0)), start_lane=lane)
         if kind == "follow_stop":
             self._clear_lane(lane, ego.s + 5, ego.s + 90)
             gap = float(rng.uniform(15.0, 35.0))
@@ -204,6 +206,8 @@ class World:
             target = lane_offset(ep.target_lane)
             tau = min(max(tau, 0.0), 1.0)
             ego.d = ep.d_from + (target - ep.d_from) * (1 - math.cos(math.pi * tau)) / 2
+        else:                        # back to the lane's centre (a closed loop's drift), ~1 s
+            ego.d += (lane_offset(lane_of(ego.d)) - ego.d) * min(1.0, dt / LANE_RETURN_S)
         ego.s += ds
         ego.v, ego.accel, ego.braking = v_new, acc, acc < -0.5
         rel = math.atan2(ego.d - d_old, max(ds, 1e-3)) if ds > 1e-3 else 0.0

@@ -86,3 +86,21 @@ def teacher_text(truth: DriveTruth, speed: float, waypoints: np.ndarray, variant
     step = WAYPOINT_ROUNDING
     rounded = np.round(np.asarray(waypoints, np.float64) / step) * step
     return " ".join(parts) + " " + format_waypoints(rounded)
+
+
+def answer_facts(text: str) -> dict:
+    """The facts an answer states, read back from the teacher's templates: bend
+    ('straight' | 'left' | 'right' | None), lead gap (m; inf: says no car; None: says
+    nothing), lane ('left' | 'middle' | 'right' | None), light state (or None)."""
+    import re
+    t = text.lower()
+    bend = ("left" if re.search(r"(bends|curves) (to the )?left", t) else
+            "right" if re.search(r"(bends|curves) (to the )?right", t) else
+            "straight" if "straight" in t.split("plan:")[0] else None)
+    m = re.search(r"(\d+) m ahead", t)
+    gap = float(m.group(1)) if m else (float("inf") if ("no vehicle" in t or "clear" in t)
+                                       else None)
+    m = re.search(r"in the (left|middle|right) lane", t)
+    light = re.search(r"light ahead is (red|yellow|green)", t)
+    return {"bend": bend, "lead_gap": gap, "lane": m.group(1) if m else None,
+            "light": light.group(1) if light else None}

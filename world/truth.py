@@ -55,9 +55,18 @@ class DriveTruth:
 
     @staticmethod
     def from_measurements(m: dict) -> "DriveTruth | None":
-        """The truth in a measurements dict, or None when it carries no pose."""
+        """The truth in a measurements dict, or None when it carries no pose. ValueError
+        naming the field for a value that is not a finite number where one belongs."""
         if not all(k in m for k in ("x", "y", "theta")):
             return None
+        for k in ("x", "y", "theta", "lead_distance", "lead_speed", "road_curvature", "speed",
+                  "lane_offset", "light_distance"):
+            v = m.get(k)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not math.isfinite(v)):
+                raise ValueError(f"field {k!r} must be a finite number, got {v!r:.40}")
+        if "lane" in m and (isinstance(m["lane"], bool) or m["lane"] not in (0, 1, 2)):
+            raise ValueError(f"field 'lane' must be 0, 1 or 2, got {m['lane']!r:.40}")
         opt = lambda k: None if m.get(k) is None else float(m[k])
         boxes = tuple(tuple(float(v) for v in b) for b in (m.get("boxes") or ())
                       if isinstance(b, (list, tuple)) and len(b) == len(BOX_FIELDS))

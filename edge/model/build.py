@@ -47,10 +47,24 @@ SMOL_BACKBONE_PRESETS = ("smol", "smol-lmdrive")
 WORDS_SEED = 1234            # the seeded projection of derive_qformer_words
 
 
+SHIPPED = Path(__file__).resolve().parent / "weights"     # the default model's trained weights
+
+
+def shipped_weights(preset: str) -> dict[str, str]:
+    """{'perception': path, 'lmdrive': path} of the trained weights the repository ships
+    for a preset (edge/model/weights/README.md says how each was made); absent ones left
+    out."""
+    files = {"perception": SHIPPED / f"{preset}-perception.safetensors",
+             "lmdrive": SHIPPED / f"{preset}-heads.safetensors"}
+    return {k: str(p) for k, p in files.items() if p.is_file()}
+
+
 def default_weights(cfg: ModelConfig) -> WeightSources:
-    """The embedded default: SmolLM2's real backbone for the smol presets, nothing for
-    other presets."""
-    return WeightSources(backbone=SMOLLM2) if cfg.name in SMOL_BACKBONE_PRESETS else WeightSources()
+    """The embedded default: SmolLM2's real backbone for the smol presets and the trained
+    weights shipped for the preset (shipped_weights); nothing for other presets."""
+    if cfg.name not in SMOL_BACKBONE_PRESETS:
+        return WeightSources()
+    return WeightSources(backbone=SMOLLM2, **shipped_weights(cfg.name))
 
 
 def derive_qformer_words(model: DSDrive) -> None:
