@@ -124,7 +124,6 @@ def summarise(rows: list[dict]) -> dict:
 
 def main() -> None:
     from edge.paths import default_bundle_dir
-    from world.source import open_source  # noqa: F401  (world installed)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bundle", type=Path, default=None)
     ap.add_argument("--seeds", default="1000-1003")

@@ -4,6 +4,38 @@ from __future__ import annotations
 import argparse
 
 SOURCE_HELP = "synthetic | synthetic:SEED | replay:DIR (default: synthetic)"
+# Upper bounds of every count option, checked at parse time (README, "Limits"): a count
+# past them is a mistake, and some would exhaust memory or libgomp before any work.
+MAX_RUN_TICKS = 10**9              # run --ticks: ~3 years at 10 Hz
+MAX_PROFILE_TICKS = 1_000_000      # profile --ticks / --warmup-ticks: under
+                                   # runtime.stats.PLANNING_WINDOW, every tick's latency stays
+                                   # in the report's percentiles
+MAX_FRAMES = 100_000               # frames per drive (train), evaluation / calibration frames
+MAX_THREADS = 256
+MAX_STEPS = 10_000_000
+MAX_BATCH = 1024
+MAX_ANSWERS = 10_000
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr (exit 2), not usage + message."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see --help)\n")
+
+
+def count(lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi] (a bool or anything else refused)."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer in {lo}..{hi}, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {v}")
+        return v
+    parse.__name__ = f"integer {lo}..{hi}"
+    return parse
 
 
 def add_preset(p: argparse.ArgumentParser, default: str | None) -> None:

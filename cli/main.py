@@ -5,7 +5,6 @@ never pull in torch. Library code raises; only this layer turns errors into exit
 """
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
 
@@ -44,18 +43,36 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     mod_name, add_parser, entry = COMMANDS[cmd]
     mod = importlib.import_module(mod_name)
-    parser = argparse.ArgumentParser(prog="dsdrive-edge")
-    sub = parser.add_subparsers(dest="command", required=True)
+    from cli.args import OneLineParser
+    parser = OneLineParser(prog="dsdrive-edge")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     getattr(mod, add_parser)(sub)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:          # argparse: --help -> 0, usage error -> 2
         return int(e.code or 0)
+    if cmd in LONG_JOBS:
+        _signals_interrupt()
     try:
         return int(getattr(mod, entry)(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+LONG_JOBS = ("quantize", "train")      # run and profile handle their own signals
+
+
+def _signals_interrupt() -> None:
+    """SIGTERM and SIGHUP end a long job as Ctrl-C does: an exception, so every temporary
+    (an export in TMPDIR, a .part file) is removed on the way out (exit 130)."""
+    import signal
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), stop)
 
 
 if __name__ == "__main__":

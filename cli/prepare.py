@@ -53,7 +53,24 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
         source = open_source(source_spec, profile.loop.tick_hz)
     except (BundleError, TokenizerError, SourceError, ValueError, OSError) as e:
         raise SetupError(str(e)) from None
+    except MemoryError:
+        raise SetupError(_memory_line(bundle_dir)) from None
+    except RuntimeError as e:           # onnxruntime / OpenVINO allocation failures
+        if "alloc" not in str(e).lower() and "memory" not in str(e).lower():
+            raise
+        raise SetupError(_memory_line(bundle_dir)) from None
     return Prepared(profile, bundle_dir, bundle, stages, errors, tokenizer, source, why)
+
+
+def _memory_line(bundle_dir: Path) -> str:
+    """One line: the memory the bundle needs, against this process's address-space limit."""
+    import resource
+    need = sum(f.stat().st_size for f in bundle_dir.iterdir() if f.is_file()) / 2**20
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    limit = "unlimited" if soft == resource.RLIM_INFINITY else f"{soft / 2**20:.0f} MB"
+    return (f"not enough memory to open the bundle {bundle_dir}: its files are {need:.0f} MB "
+            f"and the runtime needs about twice that while the stages load; this process may "
+            f"use {limit} (ulimit -v)")
 
 
 def _check_tokenizer(tok, bundle, error) -> None:

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
+
+from cli.args import MAX_PROFILE_TICKS as MAX_TICKS, count
 
 DESCRIPTION = ("Measure time and peak memory per stage on this host with the same loop as "
                "`run`, project them onto the profile's device when this host is not it, and "
@@ -23,9 +23,9 @@ def add_profile_parser(subparsers):
     p = subparsers.add_parser("profile", help="verify a bundle against a device profile",
                               description=DESCRIPTION)
     add_device(p)
-    p.add_argument("--ticks", type=int, default=60, metavar="N",
+    p.add_argument("--ticks", type=count(1, MAX_TICKS), default=60, metavar="N",
                    help="ticks measured after warm-up (default 60)")
-    p.add_argument("--warmup-ticks", type=int, default=3, metavar="N",
+    p.add_argument("--warmup-ticks", type=count(0, MAX_TICKS), default=3, metavar="N",
                    help="ticks run first and left out of every figure (default 3)")
     p.add_argument("--allowance-reference", type=float, metavar="GFLOPS",
                    help="for a shared (CI) host: the GEMM probe's GFLOP/s on a quiet host of "
@@ -38,8 +38,6 @@ def add_profile_parser(subparsers):
     return p
 
 
-MAX_TICKS = 1_000_000          # measured ticks (under runtime.stats.PLANNING_WINDOW: every
-                               # tick's latency stays in the report's percentiles)
 
 
 def _err(msg: str) -> int:
@@ -63,30 +61,14 @@ def output_paths(args) -> dict[str, list[Path]]:
     return out
 
 
-def check_output(option: str, path: Path, bundle_dir: Path | None) -> None:
-    """Refuse, before anything is measured, a path that cannot take the file: a directory,
-    something not a regular file (a device such as /dev/full, a FIFO), a place inside the
-    bundle, or a folder that cannot be created or written (probed). Missing parent folders
-    are allowed for every option alike; `make_parents` creates them."""
-    where = f"{option} {path}"
-    if path.is_dir():
-        raise OutputError(f"{where}: is a directory")
-    if path.exists() and not path.is_file():
-        raise OutputError(f"{where}: not a regular file (devices and pipes are refused)")
-    if bundle_dir is not None and bundle_dir.is_dir() \
-            and path.resolve().is_relative_to(bundle_dir.resolve()):
-        raise OutputError(f"{where}: inside the bundle {bundle_dir}")
-    base = path.parent
-    while not os.path.lexists(base) and base != base.parent:
-        base = base.parent
-    if not base.is_dir():
-        raise OutputError(f"{where}: {base} is not a directory")
-    try:                                # a real probe: os.access says yes to root
-        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
-        if path.exists():
-            open(path, "ab").close()    # writable, content untouched
-    except OSError as e:
-        raise OutputError(f"{where}: cannot write there ({e.strerror or e})") from None
+def check_output(option: str, path: Path, inputs) -> None:
+    """Refuse, before anything is measured, a path that cannot take the file
+    (edge.paths.output_problem: a directory, a special file, an input or inside one, a
+    folder that cannot be written)."""
+    from edge.paths import output_problem
+    why = output_problem(option, path, inputs)
+    if why:
+        raise OutputError(why)
 
 
 def make_parents(paths: dict[str, list[Path]]) -> None:
@@ -107,16 +89,16 @@ def profile_main(args) -> int:
     if not 1 <= args.ticks <= MAX_TICKS or not 0 <= args.warmup_ticks <= MAX_TICKS:
         return _err(f"--ticks must be in 1..{MAX_TICKS} and --warmup-ticks in 0..{MAX_TICKS}, "
                     f"got {args.ticks} and {args.warmup_ticks}")
-    from edge.paths import default_bundle_dir
     outputs = output_paths(args)
     try:                                # every output, before the bundle or any tick
         every = [p.resolve() for files in outputs.values() for p in files]
         if len(set(every)) != len(every):
             raise OutputError("--report, --trace and --plots must name different files")
+        from edge.paths import command_inputs
+        inputs = command_inputs(args.bundle, args.profile, args.source)
         for option, files in outputs.items():
             for path in files:
-                check_output(option, path, Path(args.bundle) if args.bundle
-                             else default_bundle_dir())
+                check_output(option, path, inputs)
         if "--plots" in outputs and importlib.util.find_spec("matplotlib") is None:
             raise OutputError("--plots needs matplotlib (pip install matplotlib)")
         make_parents(outputs)

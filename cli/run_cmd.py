@@ -17,6 +17,7 @@ import signal
 import sys
 from pathlib import Path
 
+from cli.args import MAX_RUN_TICKS as MAX_TICKS, count
 from edge.contract import ReasonEventKind
 
 DESCRIPTION = ("Run the planning + reasoning loop: plan every tick at the profile's rate, "
@@ -29,7 +30,8 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:
                               description=DESCRIPTION)
     add_device(p)
     stop = p.add_mutually_exclusive_group()
-    stop.add_argument("--ticks", type=int, metavar="N", help="stop after N ticks")
+    stop.add_argument("--ticks", type=count(1, MAX_TICKS), metavar="N",
+                      help=f"stop after N ticks, 1..{MAX_TICKS}")
     stop.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--log", metavar="FILE", help="write one JSON line per tick to FILE")
     p.add_argument("--quiet", action="store_true", help="print the summary only")
@@ -196,28 +198,12 @@ def _write_all(f, data: bytes) -> None:
         done += n
 
 
-def check_log_path(log: str, bundle_dir: Path) -> str | None:
-    """Why --log must not be written there, or None. Truncating a bundle file under the
-    running loop is what gave SIGBUS; so no path inside the bundle directory (symlinks
-    resolved) and no other name (a hard link) of one of its files."""
-    target = Path(log).resolve()
-    root = bundle_dir.resolve()
-    if target == root or root in target.parents:
-        return f"--log {log}: inside the bundle directory {bundle_dir}; write the log elsewhere"
-    try:
-        st = target.stat()
-    except OSError:
-        return None                     # a new file: cannot be one of the bundle's
-    for dirpath, _, names in os.walk(root):
-        for name in names:
-            try:
-                b = os.stat(os.path.join(dirpath, name))
-            except OSError:
-                continue
-            if (b.st_dev, b.st_ino) == (st.st_dev, st.st_ino):
-                return (f"--log {log}: is the bundle file {os.path.join(dirpath, name)} "
-                        f"(a link to it); write the log elsewhere")
-    return None
+def check_log_path(log: str, bundle_dir: Path, inputs=()) -> str | None:
+    """Why --log must not be written there, or None (edge.paths.output_problem: not the
+    bundle nor any input, nor a special file). Truncating a bundle file under the running
+    loop is what gave SIGBUS."""
+    from edge.paths import output_problem
+    return output_problem("--log", log, [bundle_dir, *inputs])
 
 
 class SignalStop:
@@ -259,7 +245,6 @@ class SignalStop:
         self._old = {}
 
 
-MAX_TICKS = 10**9               # ~3 years at 10 Hz
 MAX_SECONDS = 1e8               # ~3 years
 
 
@@ -300,7 +285,9 @@ def _run_main(args, signals: SignalStop) -> int:
     if problem:
         return _err(problem)
     if args.log:
-        why = check_log_path(args.log, Path(args.bundle) if args.bundle else default_bundle_dir())
+        from edge.paths import command_inputs
+        why = check_log_path(args.log, Path(args.bundle) if args.bundle else default_bundle_dir(),
+                             command_inputs(args.bundle, args.profile, args.source))
         if why:
             return _err(why)
     try:

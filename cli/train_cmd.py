@@ -21,7 +21,7 @@ DESCRIPTION = ("Fit the projection llm_proj, the waypoint, end and reasoning hea
 
 
 def add_train_parser(subparsers) -> argparse.ArgumentParser:
-    from cli.args import add_preset
+    from cli.args import MAX_ANSWERS, MAX_BATCH, MAX_FRAMES, MAX_STEPS, MAX_THREADS, add_preset, count
     from training.bridge import BridgeFitOptions as B
     from training.fit import FitOptions as F
     from training.train import DEFAULT_HOLDOUT, DEFAULT_SOURCES, FIT_SCHEDULE
@@ -35,8 +35,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                    help="heads (default): llm_proj and the heads on the frozen parts; "
                         "perception: the vision encoder, ln_vision and the Q-Former on the "
                         "synthetic world's truth (LMDrive's stage 1; training/perception.py)")
-    p.add_argument("--stride", type=int, default=4,
-                   help="perception: frames between training samples (default: 4)")
+    p.add_argument("--stride", type=count(1, 1000), default=4,
+                   help="perception: frames between training samples, 1..1000 (default: 4)")
     p.add_argument("--source", action="append", default=[], metavar="SPEC",
                    help="training drives (repeatable): synthetic:SEEDS (e.g. 0-3 or 0,2,5) or "
                         f"replay:DIR with poses in its measurements (default: "
@@ -46,15 +46,16 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                         f"{' '.join(DEFAULT_HOLDOUT)})")
     p.add_argument("--out", required=True, metavar="FILE.safetensors",
                    help="checkpoint to write (the report goes beside it as FILE.json)")
-    p.add_argument("--frames", type=int, default=None,
-                   help=f"frames per synthetic drive, 10 Hz (default: {T.frames}; perception: "
-                        f"800)")
-    p.add_argument("--steps", type=int, default=None,
-                   help=f"optimizer steps (default per preset: {per_preset(0, '')})")
-    p.add_argument("--batch", type=int, default=F.batch,
-                   help=f"samples per step (default: {F.batch})")
-    p.add_argument("--lr", type=float, default=F.lr,
-                   help=f"peak learning rate (default: {F.lr:g})")
+    p.add_argument("--frames", type=count(8, MAX_FRAMES), default=None,
+                   help=f"frames per synthetic drive, 10 Hz, 8..{MAX_FRAMES} (default: "
+                        f"{T.frames}; perception: 400)")
+    p.add_argument("--steps", type=count(1, MAX_STEPS), default=None,
+                   help=f"optimizer steps, 1..{MAX_STEPS} (default per preset: "
+                        f"{per_preset(0, '')})")
+    p.add_argument("--batch", type=count(1, MAX_BATCH), default=None,
+                   help=f"samples per step, 1..{MAX_BATCH} (default: {F.batch}; perception: 12)")
+    p.add_argument("--lr", type=float, default=None,
+                   help=f"peak learning rate (default: {F.lr:g}; perception: 3e-4)")
     p.add_argument("--minutes", type=float, default=None,
                    help="time budget of each of the two fits (llm_proj + planning heads, then "
                         "the reasoning head): the schedule shrinks to the steps that fit and "
@@ -62,10 +63,11 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--planning-epochs", type=float, default=B.epochs,
                    help=f"passes over the training episodes when fitting llm_proj and the "
                         f"planning heads (default: {B.epochs:g})")
-    p.add_argument("--answers", type=int, default=T.answers,
-                   help=f"held-out key frames whose answers are decoded (default: {T.answers})")
-    p.add_argument("--threads", type=int, default=T.threads,
-                   help=f"torch threads (default: {T.threads})")
+    p.add_argument("--answers", type=count(0, MAX_ANSWERS), default=T.answers,
+                   help=f"held-out key frames whose answers are decoded, 0..{MAX_ANSWERS} "
+                        f"(default: {T.answers})")
+    p.add_argument("--threads", type=count(1, MAX_THREADS), default=T.threads,
+                   help=f"torch threads, 1..{MAX_THREADS} (default: {T.threads})")
     return p
 
 
@@ -117,6 +119,9 @@ def train_main(args) -> int:
         return _fail(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}", 2)
     if args.frames is None:
         args.frames = TrainOptions.frames
+    from training.fit import FitOptions
+    args.batch = FitOptions.batch if args.batch is None else args.batch
+    args.lr = FitOptions.lr if args.lr is None else args.lr
     for name, v, lo in (("--frames", args.frames, 8), ("--batch", args.batch, 1),
                         ("--threads", args.threads, 1), ("--answers", args.answers, 0)):
         if v < lo:
@@ -153,6 +158,9 @@ def train_main(args) -> int:
         return _fail(str(e), 2)
     except TrainingDataError as e:
         return _fail(str(e), 1)
+    except OSError as e:                # the checkpoint or report cannot be written (a full
+        return _fail(f"cannot write {args.out} or its report: {e.strerror or e}; nothing "
+                     f"was left half-written", 1)
     r = result.report
     plan, held = r["heldout"]["planning"], r["heldout"]
     ans = held["answers"] or {}

@@ -150,3 +150,59 @@ def write_atomic(dest: str | os.PathLike, data: bytes | str) -> None:
     """dest's whole content, atomically (AtomicFile)."""
     with AtomicFile(dest) as tmp:
         tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+
+
+class StrictJsonError(ValueError):
+    """JSON that is valid only loosely: a duplicate key, NaN / Infinity, a float past
+    float64, nesting past the limit (one line)."""
+
+
+def _json_depth(text: str) -> int:
+    """Deepest [ / { nesting outside strings (counted before parsing)."""
+    depth = best = 0
+    in_str = escaped = False
+    for ch in text:
+        if in_str:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "[{":
+            depth += 1
+            best = max(best, depth)
+        elif ch in "]}":
+            depth -= 1
+    return best
+
+
+def loads_strict(text: str, max_depth: int = 32):
+    """json.loads refusing what a file we trust must not hold: nesting past max_depth
+    (checked before parsing), duplicate keys (the last one would silently win), NaN,
+    Infinity and numbers past float64. StrictJsonError / json.JSONDecodeError (both
+    ValueError)."""
+    import json
+    import math as _math
+    if _json_depth(text) > max_depth:
+        raise StrictJsonError(f"nested deeper than {max_depth} levels")
+
+    def pairs(items):
+        out = {}
+        for k, v in items:
+            if k in out:
+                raise StrictJsonError(f"duplicate key {k!r}")
+            out[k] = v
+        return out
+
+    def constant(name):
+        raise StrictJsonError(f"{name} is not a number JSON allows")
+
+    def number(text):
+        v = float(text)
+        if not _math.isfinite(v):
+            raise StrictJsonError(f"number {text[:20]} is out of range")
+        return v
+    return json.loads(text, object_pairs_hook=pairs, parse_constant=constant, parse_float=number)

@@ -18,3 +18,70 @@ def home() -> Path:
 def default_bundle_dir() -> Path:
     """The bundle `quantize` builds with no arguments and `run` / `profile` use by default."""
     return home() / "bundles" / DEFAULT_BUNDLE_NAME
+
+
+def output_problem(option: str, path: str | os.PathLike, inputs=()) -> str | None:
+    """Why `option path` must not be written (one line), or None. Refused, before any
+    work: a directory; an existing file that is not a regular file (a FIFO, a socket, a
+    device: writing could block or go nowhere); one of the command's `inputs` (files or
+    directories) or a path inside one, symlinks resolved, or another name (a hard link)
+    of a file there; a folder that cannot be created or written (probed, since os.access
+    says yes to root). Missing parent folders are allowed (the caller creates them)."""
+    import stat
+    import tempfile
+    path = Path(path)
+    where = f"{option} {path}"
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        st = None
+    except OSError as e:
+        return f"{where}: cannot use it ({e.strerror or e})"
+    if st is not None and stat.S_ISDIR(st.st_mode):
+        return f"{where}: is a directory"
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        return f"{where}: not a regular file (devices, pipes and sockets are refused)"
+    target = path.resolve()
+    for src in inputs:
+        src = Path(src)
+        if not os.path.lexists(src):
+            continue
+        root = src.resolve()
+        if target == root or root in target.parents:
+            kind = "the input" if not root.is_dir() else "inside the input"
+            return f"{where}: {kind} {src}; write it elsewhere"
+        if st is None:
+            continue
+        files = [root] if not root.is_dir() else (
+            Path(d, n) for d, _, names in os.walk(root) for n in names)
+        for f in files:
+            try:
+                b = os.stat(f)
+            except OSError:
+                continue
+            if (b.st_dev, b.st_ino) == (st.st_dev, st.st_ino):
+                return f"{where}: is the input file {f} (a link to it); write it elsewhere"
+    base = path.parent
+    while not os.path.lexists(base) and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        return f"{where}: {base} is not a directory"
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
+        if st is not None:
+            with open(path, "ab"):         # writable, content untouched
+                pass
+    except OSError as e:
+        return f"{where}: cannot write there ({e.strerror or e})"
+    return None
+
+
+def command_inputs(bundle: str | None, profile: str | None, source: str | None) -> list[Path]:
+    """The files and folders a run or profile reads: the bundle, a profile given as a
+    path, a replay directory (outputs must not overwrite any of them)."""
+    out = [Path(bundle) if bundle else default_bundle_dir()]
+    if profile and (os.sep in profile or profile.endswith(".toml")):
+        out.append(Path(profile))
+    if source and source.startswith("replay:"):
+        out.append(Path(source.split(":", 1)[1]))
+    return out

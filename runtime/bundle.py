@@ -15,7 +15,6 @@ payloads by length, so a large inline-weight file costs a scan of its headers on
 """
 from __future__ import annotations
 
-import json
 import math
 import re
 import zipfile
@@ -157,17 +156,6 @@ def check_session_io(entry: StageEntry, session) -> None:
 
 # --- manifest and files --------------------------------------------------------------
 
-def _no_constant(name: str):
-    raise ValueError(f"{name} is not a number JSON allows")
-
-
-def _finite_float(text: str) -> float:
-    x = float(text)
-    if not math.isfinite(x):            # 1e999 reads as inf
-        raise ValueError(f"{text} is not a finite number")
-    return x
-
-
 def _depth(obj) -> int:
     """Nesting depth of JSON values, walked without recursion."""
     deepest, todo = 0, [(obj, 1)]
@@ -181,12 +169,14 @@ def _depth(obj) -> int:
 
 
 def parse_manifest_text(text: str, path: Path) -> object:
-    """json.loads, strict: NaN, Infinity and 1e999 refused, nesting and size bounded."""
+    """json.loads, strict (edge.files.loads_strict): NaN, Infinity, 1e999 and duplicate
+    keys refused, nesting (before parsing) and size bounded."""
     if len(text) > MANIFEST_MAX_BYTES:
         raise BundleError(f"{path}: {len(text)} bytes, more than a manifest can be "
                           f"({MANIFEST_MAX_BYTES >> 20} MB)")
+    from edge.files import loads_strict
     try:
-        value = json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+        value = loads_strict(text, MANIFEST_MAX_DEPTH)
     except RecursionError:
         raise BundleError(f"{path}: not valid JSON (nested too deep)") from None
     except ValueError as e:             # JSONDecodeError, a non-finite number, a 5000-digit int

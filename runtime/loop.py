@@ -294,11 +294,31 @@ class Loop:
         return self.summary
 
 
+MODEL_HZ = 10.0             # the rate the model's history is defined at (MODEL_SPEC 5)
+
+
+def history_at(history: HistoryConfig, tick_hz: float) -> HistoryConfig:
+    """The model's history rules at another tick rate, the same in seconds: the LLM sees
+    a frame every stride / 10 Hz = 0.4 s (every 2nd frame at 5 Hz) and a history holds
+    max_frames / 10 Hz = 40 s. The heads were trained on those spacings."""
+    from dataclasses import replace
+    if abs(tick_hz - MODEL_HZ) < 1e-9:
+        return history
+    scale = tick_hz / MODEL_HZ
+    stride = max(1, round(history.stride * scale))
+    return replace(history, stride=stride,
+                   max_frames=max(stride, round(history.max_frames * scale)))
+
+
 def build_loop(bundle, profile, stages, source: Iterable[Frame], tokenizer,
                options: LoopOptions = LoopOptions()) -> Loop:
     """The loop over a verified bundle (runtime.bundle.Bundle: its model config, token
     table and stage weights' size), its stage backend (runtime.stages.BundleStages, or any
     object with that interface), a frame source and the bundle's tokenizer. `run`,
-    `profile` and bench/compare.py build theirs here, so they cannot drift apart."""
+    `profile` and bench/compare.py build theirs here, so they cannot drift apart. The
+    history follows the profile's tick rate (history_at) unless the options give one."""
+    from dataclasses import replace
+    if options.history is None:
+        options = replace(options, history=history_at(bundle.config.history, profile.loop.tick_hz))
     return Loop(stages, source, profile, cfg=bundle.config, tokenizer=tokenizer,
                 embeddings=bundle.embeddings, weight_bytes=bundle.weight_bytes, options=options)

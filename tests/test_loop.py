@@ -533,3 +533,17 @@ def test_status_line_in_place_on_a_tty_periodic_otherwise():
         status(r)
     status.end()
     assert tty.getvalue().count("\r") >= 12 and "steer" in tty.getvalue()
+
+
+def test_history_keeps_its_seconds_at_another_tick_rate():
+    """MODEL_SPEC 5 at 10 Hz: a strided frame every 0.4 s, 40 s of history; at 5 Hz that is
+    every 2nd frame and 200 frames, and the cache holds the same number of frames."""
+    from edge.config import SMOL
+    from runtime.loop import history_at
+    h = SMOL.history
+    assert history_at(h, 10.0) == h
+    five = history_at(h, 5.0)
+    assert (five.stride, five.max_frames) == (2, 200)
+    assert five.max_frames_in_sequence == h.max_frames_in_sequence
+    slow = history_at(h, 0.5)
+    assert slow.stride == 1 and slow.max_frames_in_sequence <= h.max_frames_in_sequence

@@ -106,3 +106,23 @@ def test_train_stage_perception_refuses_bad_arguments_in_one_line(tmp_path, caps
                str(tmp_path / "p.safetensors"), *argv])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and words in err[0]
+
+
+def test_mirroring_twice_is_the_identity_and_moves_the_targets(tiny_cache):
+    from edge.model.build import build_model
+    from training.perception import batch_tensors, mirror
+    model, _ = build_model(TINY)
+    cells = model.visual_encoder.lidar_backbone.point_pillar_net.pillar_cells
+    x = batch_tensors(tiny_cache, np.arange(4), cells)
+    flip = torch.tensor([True, False, True, False])
+    bev = TINY.vision.bev_size
+    m = mirror(x, flip, {7: 9, 9: 7}, cells, bev)
+    assert torch.equal(m["front"][0], x["front"][0].flip(-1))
+    assert torch.equal(m["left"][0], x["right"][0].flip(-1)) and torch.equal(m["front"][1], x["front"][1])
+    assert torch.equal(m["waypoints"][0, :, 0], -x["waypoints"][0, :, 0])
+    assert torch.equal(m["classes"][0, 0], 2 - x["classes"][0, 0])
+    back = mirror(m, flip, {7: 9, 9: 7}, cells, bev)
+    for k in ("front", "left", "right", "rear", "waypoints", "facts", "classes", "ids", "lidar"):
+        torch.testing.assert_close(back[k], x[k], rtol=0, atol=0, equal_nan=True, msg=k)
+    torch.testing.assert_close(back["det"], x["det"])
+    assert torch.equal(back["lidar_cells"], x["lidar_cells"])

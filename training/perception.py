@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from edge.config import N_WAYPOINTS, ModelConfig
-from training.perception_data import (BENDS, CLASSES, DET_CHANNELS, FACTS, PerceptionCache,
-                                      from_u8)
+from training.perception_data import DET_CHANNELS, FACTS, PerceptionCache, from_u8
 from world.truth import LIGHT_STATES, constant_velocity_waypoints
 
 PARTS = ("visual_encoder", "ln_vision", "Qformer", "query_tokens")
@@ -66,7 +65,7 @@ def batch_tensors(cache: PerceptionCache, rows: np.ndarray, pillar_cells) -> dic
     a = cache.arrays
     rows = np.sort(rows)
     n = int(a["npoints"][rows].max(initial=1))
-    lidar = torch.from_numpy(a["lidar"][rows, :max(n, 1)].astype(np.float32))
+    lidar = torch.from_numpy(a["lidar"][rows][:, :max(n, 1)].astype(np.float32))
     npts = torch.from_numpy(a["npoints"][rows].astype(np.int64))
     sides = from_u8(a["sides"][rows])                                     # [B, 4, 3, S, S]
     t = lambda k: torch.from_numpy(np.ascontiguousarray(a[k][rows]))
@@ -80,6 +79,62 @@ def batch_tensors(cache: PerceptionCache, rows: np.ndarray, pillar_cells) -> dic
 
 
 SENSORS = ("front", "left", "right", "rear", "focus", "lidar", "lidar_cells", "speed")
+
+
+def mirror(x: dict, flip: torch.Tensor, swap_ids: dict[int, int], pillar_cells, bev: int) -> dict:
+    """The world mirrored left-right for the samples where flip [B] is True: images
+    flipped (left and right views swapped), LiDAR y negated (cells recomputed), and every
+    target mirrored (BEV columns and yaw, waypoint x, lane and bend left <-> right, lane
+    offset and curvature negated); the instruction's 'left' and 'right' tokens swapped
+    (swap_ids), so a lane change still says where it goes. Data, twice over, and a
+    symmetry the model should have."""
+    if not bool(flip.any()):
+        return x
+    x = dict(x)
+    f = flip
+    hflip = lambda t: torch.where(f.view(-1, *[1] * (t.dim() - 1)), t.flip(-1), t)
+    left, right = x["left"], x["right"]
+    x["left"] = hflip(torch.where(f.view(-1, 1, 1, 1), right, left))
+    x["right"] = hflip(torch.where(f.view(-1, 1, 1, 1), left, right))
+    for k in ("front", "rear", "focus"):
+        x[k] = hflip(x[k])
+    lidar = x["lidar"].clone()
+    lidar[f, :, 1] = -lidar[f, :, 1]                    # rotated frame: x' forward, y' right
+    valid = x["lidar_cells"] >= 0
+    x["lidar"] = lidar
+    cells = pillar_cells(lidar, torch.full((lidar.shape[0],), lidar.shape[1]))
+    # padding rows are zeros at (0, 0): keep the original validity of each row
+    x["lidar_cells"] = torch.where(valid, cells, -1)
+    det = x["det"].view(-1, bev, bev, x["det"].shape[-1])
+    mdet = det.flip(2).clone()
+    mdet[..., 2] = torch.where(mdet[..., 0] > 0.5, 1.0 - mdet[..., 2], mdet[..., 2])
+    mdet[..., 3] = -mdet[..., 3]
+    x["det"] = torch.where(f.view(-1, 1, 1, 1), mdet, det).view_as(x["det"])
+    wp = x["waypoints"].clone()
+    wp[f, :, 0] = -wp[f, :, 0]
+    x["waypoints"] = wp
+    facts = x["facts"].clone()
+    for name in ("lane_offset", "curvature"):
+        facts[f, FACTS.index(name)] = -facts[f, FACTS.index(name)]
+    x["facts"] = facts
+    cls = x["classes"].clone()
+    cls[f, 0] = 2 - cls[f, 0]                            # lanes 0 <-> 2
+    bend = cls[f, 1]
+    cls[f, 1] = torch.where(bend == 1, 2, torch.where(bend == 2, 1, bend))
+    x["classes"] = cls
+    ids = x["ids"].clone()
+    for a, b in swap_ids.items():
+        ids[f] = torch.where(x["ids"][f] == a, b, ids[f])
+    x["ids"] = ids
+    return x
+
+
+def left_right_ids(tokenizer) -> dict[int, int]:
+    """{id of 'left': id of 'right', and back} as the instructions tokenise them."""
+    a = tokenizer.encode("Change to the left lane.")
+    b = tokenizer.encode("Change to the right lane.")
+    pairs = [(x, y) for x, y in zip(a, b) if x != y]
+    return {**dict(pairs), **{y: x for x, y in pairs}} if len(a) == len(b) else {}
 
 
 def forward(model, heads: PerceptionHeads, x: dict) -> dict[str, torch.Tensor]:
@@ -130,6 +185,7 @@ class PerceptionOptions:
     seed: int = 0
     checkpoint_every: int = 200
     eval_every: int = 1000
+    mirror: float = 0.0          # share of training samples mirrored left-right (mirror())
 
 
 def _lr(step: int, o: PerceptionOptions) -> float:
@@ -147,7 +203,8 @@ def trainable(model) -> list[nn.Parameter]:
 
 def fit(model, cache: PerceptionCache, opts: PerceptionOptions, checkpoint: Path | None = None,
         holdout: PerceptionCache | None = None, progress=lambda step, total, losses: None,
-        log=lambda msg: None) -> tuple[PerceptionHeads, dict]:
+        log=lambda msg: None, swap_ids: dict[int, int] | None = None
+        ) -> tuple[PerceptionHeads, dict]:
     """Train the perception parts of `model` in place; returns (heads, report). With
     `checkpoint`, the state every checkpoint_every steps goes there and a run resumes
     from it (same options)."""
@@ -182,6 +239,9 @@ def fit(model, cache: PerceptionCache, opts: PerceptionOptions, checkpoint: Path
         for g in optim.param_groups:
             g["lr"] = _lr(step, opts)
         x = batch_tensors(cache, rng.choice(len(cache), opts.batch, replace=False), cells)
+        if opts.mirror > 0:
+            flip = torch.from_numpy(rng.random(opts.batch) < opts.mirror)
+            x = mirror(x, flip, swap_ids or {}, cells, model.cfg.vision.bev_size)
         out = losses(forward(model, heads, x), x)
         optim.zero_grad(set_to_none=True)
         out["total"].backward()

@@ -11,7 +11,6 @@ the light, lane, bend, lead car, speed and waypoints.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -132,13 +131,46 @@ def _shapes(cfg: ModelConfig) -> dict:
             for k, (s, d) in FIELDS.items()}
 
 
+class _Rows:
+    """One cached field read by rows with pread: the file is not mapped, so the pages read
+    stay the kernel's cache and never count in this process's resident set (a memory map
+    of the 3.5 GB training cache grew the training's RSS by 2.9 GB)."""
+
+    def __init__(self, path: Path):
+        import os
+        with open(path, "rb") as f:
+            major, _ = np.lib.format.read_magic(f)
+            read = (np.lib.format.read_array_header_1_0 if major == 1
+                    else np.lib.format.read_array_header_2_0)
+            shape, _, dtype = read(f)
+            self.offset = f.tell()
+        self.shape, self.dtype = shape, dtype
+        self.row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize
+        self.fd = os.open(path, os.O_RDONLY)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> np.ndarray:
+        import os
+        if isinstance(rows, slice):
+            rows = np.arange(len(self))[rows]
+        rows = np.atleast_1d(np.asarray(rows, np.int64))
+        out = np.empty((len(rows), *self.shape[1:]), self.dtype)
+        flat = out.reshape(len(rows), -1).view(np.uint8)
+        for k, r in enumerate(rows):
+            data = os.pread(self.fd, self.row_bytes, self.offset + int(r) * self.row_bytes)
+            flat[k] = np.frombuffer(data, np.uint8)
+        return out
+
+
 class PerceptionCache:
-    """The arrays of one cache directory (read-only memory maps)."""
+    """The arrays of one cache directory, read by rows (_Rows)."""
 
     def __init__(self, root: Path):
         self.root = Path(root)
         self.meta = json.loads((self.root / "meta.json").read_text())
-        self.arrays = {k: np.load(self.root / f"{k}.npy", mmap_mode="r") for k in FIELDS}
+        self.arrays = {k: _Rows(self.root / f"{k}.npy") for k in FIELDS}
         self.n = len(self.arrays["speed"])
 
     def __len__(self) -> int:

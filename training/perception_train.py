@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import platform
 import time
 from dataclasses import asdict, dataclass, field
@@ -28,13 +27,16 @@ FORMAT = "dsdrive-edge-perception-v1"
 @dataclass
 class PerceptionTrainOptions:
     preset: str = "smol"
-    seeds: tuple[int, ...] = tuple(range(10, 40))
+    # 120 drives of 40 s: a first run on 30 drives of 80 s (the same 6000 samples per
+    # seed... half) fitted its training drives (waypoint probe 0.36 m) far better than the
+    # held-out ones (0.95 m, constant velocity 1.03 m): more drives, fewer frames each.
+    seeds: tuple[int, ...] = tuple(range(10, 130))
     holdout: tuple[int, ...] = tuple(range(1000, 1004))
-    frames: int = 800                 # a training drive's frames (10 Hz)
+    frames: int = 400                 # a training drive's frames (10 Hz)
     holdout_frames: int = 600
     stride: int = 4                   # frames between samples
     out: Path = Path("perception.safetensors")
-    fit: PerceptionOptions = field(default_factory=PerceptionOptions)
+    fit: PerceptionOptions = field(default_factory=lambda: PerceptionOptions(mirror=0.5))
     threads: int = 2
     workers: int = 2                  # processes rendering the caches
 
@@ -66,13 +68,20 @@ def train_perception(opts: PerceptionTrainOptions, log: Callable[[str], None] = 
     log(f"perception: {len(caches['train'])} training and {len(caches['holdout'])} held-out "
         f"samples ({time.perf_counter() - t0:.0f} s)")
     model, _ = build_model(cfg)
+    # The backbone is not trained here, nor run: its token table made the Q-Former's
+    # word table (derive_qformer_words); free its ~0.6 GB.
+    model.llm_model = torch.nn.Module()
     ckpt = opts.out.with_suffix(".ckpt")
 
     def progress(step, total, losses):
         status(f"step {step}/{total}: loss {losses['total']:.3f} (det {losses['det']:.3f}, "
                f"waypoints {losses['waypoints']:.2f}, probe {losses['probe_waypoints']:.2f})")
 
-    heads, report = fit(model, caches["train"], opts.fit, ckpt, caches["holdout"], progress, log)
+    from training.perception import left_right_ids
+    from quantize.pipeline import load_tokenizer
+    swap = left_right_ids(load_tokenizer(None, cfg))
+    heads, report = fit(model, caches["train"], opts.fit, ckpt, caches["holdout"], progress, log,
+                        swap)
     state = perception_state(model)
     from safetensors.torch import save_file
     from training.train import CHECKPOINT_FORMAT

@@ -19,7 +19,7 @@ import numpy as np
 
 from edge.sensors import Frame
 from world.lidar import sweep
-from world.road import LANE_WIDTH, ROAD_HALF_WIDTH, lane_of, lane_offset
+from world.road import ROAD_HALF_WIDTH, lane_of, lane_offset
 from world.scenario import EGO_LENGTH, EGO_WIDTH, World
 from world.scene import snapshot, truth_of
 from world.truth import DriveTruth, ego_waypoints

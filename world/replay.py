@@ -15,7 +15,7 @@ from typing import Iterable, Iterator, Protocol
 
 import numpy as np
 
-from edge.files import open_regular, read_bytes, read_npy
+from edge.files import loads_strict, open_regular, read_bytes, read_npy
 from edge.sensors import CAMERA_SHAPES, Frame
 from world.truth import DriveTruth
 
@@ -168,7 +168,7 @@ class ReplaySource:
     def _measurements(self, n: int) -> dict:
         path = self._files["measurements"][n]
         try:
-            m = json.loads(read_bytes(path, MAX_MEASUREMENTS_BYTES).decode("utf-8"))
+            m = loads_strict(read_bytes(path, MAX_MEASUREMENTS_BYTES).decode("utf-8"), 8)
         except (OSError, ValueError) as e:
             raise SourceError(f"{path}: cannot read JSON ({e})") from None
         if not isinstance(m, dict):

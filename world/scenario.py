@@ -169,7 +169,7 @@ class World:
     def step(self, controls: tuple[float, float, float] | None = None) -> None:
         """Advance dt: cars (IDM), then the ego (the expert, or steer/throttle/brake),
         then the episode's completion and the next episode."""
-        ego, ep = self.ego, self.ep
+        ego = self.ego
         for lt in self.lights:
             lt.trigger(self.t, ego.s)
         self.cars.step(self.dt, self.t, self.lights, ego.s, ego.d, EGO_LENGTH, ego.v)
