@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 
 SOURCE_HELP = "synthetic | synthetic:SEED | replay:DIR (default: synthetic)"
 # Upper bounds of every count option, checked at parse time (README, "Limits"): a count
@@ -21,6 +22,10 @@ class OneLineParser(argparse.ArgumentParser):
     """argparse, but a usage error is one line on stderr (exit 2), not usage + message."""
 
     def error(self, message: str):
+        # "argument --ticks: must be in 1..N, got 0" reads "--ticks must be in 1..N, got 0"
+        m = re.fullmatch(r"argument (-[^:]+): (must .*)", message)
+        if m:
+            message = f"{m.group(1).split('/')[-1]} {m.group(2)}"
         self.exit(2, f"{self.prog}: {message} (see --help)\n")
 
 

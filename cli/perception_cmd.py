@@ -47,7 +47,7 @@ def perception_main(args) -> int:
     frames = args.frames if args.frames is not None else d.frames
     for name, v, lo, hi in (("--frames", frames, 8, MAX_FRAMES),
                             ("--stride", args.stride, 1, 1000), ("--batch", args.batch or 1, 1, 256),
-                            ("--threads", args.threads, 1, 256),
+                            ("--threads", args.threads or d.threads, 1, 256),
                             ("--steps", args.steps or 1, 1, MAX_STEPS)):
         if not lo <= v <= hi:
             return _fail(f"{name} must be in [{lo}, {hi}], got {v}")
@@ -56,7 +56,8 @@ def perception_main(args) -> int:
         return _fail(f"--lr must be in (0, 1], got {lr}")
     fit = replace(d.fit, batch=args.batch or d.fit.batch, lr=lr, steps=args.steps or d.fit.steps)
     opts = replace(d, preset=args.preset, seeds=seeds, holdout=holdout, frames=frames,
-                   stride=args.stride, out=Path(args.out), fit=fit, threads=args.threads)
+                   stride=args.stride, out=Path(args.out), fit=fit,
+                   threads=args.threads or d.threads)
     from cli.train_cmd import ProgressBar
     bar = ProgressBar(sys.stderr)
     try:

@@ -66,8 +66,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--answers", type=count(0, MAX_ANSWERS), default=T.answers,
                    help=f"held-out key frames whose answers are decoded, 0..{MAX_ANSWERS} "
                         f"(default: {T.answers})")
-    p.add_argument("--threads", type=count(1, MAX_THREADS), default=T.threads,
-                   help=f"torch threads, 1..{MAX_THREADS} (default: {T.threads})")
+    p.add_argument("--threads", type=count(1, MAX_THREADS), default=None,
+                   help=f"torch threads, 1..{MAX_THREADS} (default: {T.threads}; perception: 2)")
     return p
 
 
@@ -106,6 +106,29 @@ def _fail(msg: str, code: int) -> int:
     return code
 
 
+def _resolve_numbers(args, TrainOptions) -> str | None:
+    """The heads stage's defaults for the options left None (the perception stage has its
+    own); the first problem with a number, or None."""
+    from training.fit import FitOptions
+    args.frames = TrainOptions.frames if args.frames is None else args.frames
+    args.batch = FitOptions.batch if args.batch is None else args.batch
+    args.lr = FitOptions.lr if args.lr is None else args.lr
+    args.threads = TrainOptions.threads if args.threads is None else args.threads
+    for name, v, lo in (("--frames", args.frames, 8), ("--batch", args.batch, 1),
+                        ("--threads", args.threads, 1), ("--answers", args.answers, 0)):
+        if v < lo:
+            return f"{name} must be >= {lo}, got {v}"
+    if args.steps is not None and args.steps < 1:
+        return f"--steps must be >= 1, got {args.steps}"
+    if not 0 < args.lr <= 1:
+        return f"--lr must be in (0, 1], got {args.lr}"
+    if args.minutes is not None and not 0 < args.minutes <= 24 * 60:
+        return f"--minutes must be in (0, 1440], got {args.minutes}"
+    if not 0 < args.planning_epochs <= 1000:
+        return f"--planning-epochs must be in (0, 1000], got {args.planning_epochs}"
+    return None
+
+
 def train_main(args) -> int:
     if args.stage == "perception":
         from cli.perception_cmd import perception_main
@@ -117,23 +140,9 @@ def train_main(args) -> int:
                                 check_output, default_fit, train)
     if args.preset not in PRESETS:
         return _fail(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}", 2)
-    if args.frames is None:
-        args.frames = TrainOptions.frames
-    from training.fit import FitOptions
-    args.batch = FitOptions.batch if args.batch is None else args.batch
-    args.lr = FitOptions.lr if args.lr is None else args.lr
-    for name, v, lo in (("--frames", args.frames, 8), ("--batch", args.batch, 1),
-                        ("--threads", args.threads, 1), ("--answers", args.answers, 0)):
-        if v < lo:
-            return _fail(f"{name} must be >= {lo}, got {v}", 2)
-    if args.steps is not None and args.steps < 1:
-        return _fail(f"--steps must be >= 1, got {args.steps}", 2)
-    if not 0 < args.lr <= 1:
-        return _fail(f"--lr must be in (0, 1], got {args.lr}", 2)
-    if args.minutes is not None and not 0 < args.minutes <= 24 * 60:
-        return _fail(f"--minutes must be in (0, 1440], got {args.minutes}", 2)
-    if not 0 < args.planning_epochs <= 1000:
-        return _fail(f"--planning-epochs must be in (0, 1000], got {args.planning_epochs}", 2)
+    problem = _resolve_numbers(args, TrainOptions)
+    if problem:
+        return _fail(problem, 2)
     sources = args.source or list(DEFAULT_SOURCES)
     holdout = args.holdout or list(DEFAULT_HOLDOUT)
     try:

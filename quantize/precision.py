@@ -446,7 +446,9 @@ RECIPES: dict[tuple[str, Precision], Recipe] = {
     # the most sensitive) stay 8-bit.
     ("backbone", INT4): Recipe((replace(INT4_WO, exclude=(DOWN_PROJ,)), INT8_WO)),
     ("plan_heads", INT8): Recipe((INT8_WO,)),
-    ("plan_heads", INT4): Recipe((WeightOnly(bits=4, block_size=32, symmetric=False),)),
+    # int4 heads (no mix uses them: planning stays fp32): blocks of 16, the heads' matrices
+    # are small (tiny's random heads: waypoint error 0.16 at blocks of 32, over INT4's 0.15)
+    ("plan_heads", INT4): Recipe((WeightOnly(bits=4, block_size=16, symmetric=False),)),
     ("reason", INT8): Recipe((INT8_WO,)),
     # The tied vocabulary projection decides every token: 8-bit in the int4 recipe too.
     ("reason", INT4): Recipe((replace(INT4_WO, exclude=("vocab_t",)), INT8_WO)),

@@ -212,7 +212,7 @@ def test_row10_train_that_cannot_write_says_so_in_one_line(tmp_path):
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["train", "--threads", "100000", "--out", "x.safetensors"], "--threads: must be in 1..256"),
+    (["train", "--threads", "100000", "--out", "x.safetensors"], "--threads must be in 1..256"),
     (["train", "--frames", "1000000000", "--out", "x.safetensors"], "--frames: must be in"),
     (["train", "--batch", "0", "--out", "x.safetensors"], "--batch: must be in"),
     (["train", "--source", "synthetic:0-999999999", "--out", "x.safetensors"], "seeds"),

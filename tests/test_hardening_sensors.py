@@ -374,8 +374,10 @@ def test_run_cli_holds_on_bad_replay_frames_and_logs_why(cli_bundle, tmp_path, c
     rows = [json.loads(line) for line in log.read_text().splitlines()]
     assert [r["action"] for r in rows] == ["plan"] * 3 + ["hold"] + ["plan"] * 2 + ["hold"] + \
         ["plan"] * 2
-    assert "speed is not finite" in rows[3]["fault"] and "surrogate" in rows[6]["fault"]
-    assert "tick 3: hold: bad frame: speed is not finite" in out
+    # a NaN in a replay's JSON is refused by the strict reader (edge.files), before the
+    # frame's own check would call the speed not finite
+    assert "NaN is not a number JSON allows" in rows[3]["fault"] and "surrogate" in rows[6]["fault"]
+    assert "tick 3: hold: " in out and "NaN is not a number JSON allows" in out
     assert "bad frames 2" in out
 
 

@@ -166,8 +166,10 @@ def test_cli_defaults_are_the_options_defaults():
     assert (m.preset, m.eval_instructions, m.eval_frames, m.calib_frames) == \
         (opts.preset, opts.eval_episodes, opts.eval_frames, opts.calib_frames)
     t = parser.parse_args(["train", "--out", "h.safetensors"])
-    assert (t.preset, t.frames, t.answers, t.threads) == (
-        TrainOptions.preset, TrainOptions.frames, TrainOptions.answers, TrainOptions.threads)
+    assert (t.preset, t.answers) == (TrainOptions.preset, TrainOptions.answers)
+    # --frames, --threads, --steps, --batch, --lr: None, resolved by the stage (heads:
+    # TrainOptions / FitOptions; perception: PerceptionTrainOptions)
+    assert (t.frames, t.threads, t.steps, t.batch, t.lr) == (None,) * 5
     assert opts.preset == m.preset == t.preset == DEFAULT_PRESET
     assert set(FIT_SCHEDULE) == set(PRESETS)          # every preset has its fit schedule
 

@@ -89,7 +89,11 @@ def test_inspect_smol_counts():
     import json
     parts = {r["part"]: r["parameters"] for r in json.loads(out)["parts"]}
     assert parts["backbone"] == 134_515_008
-    assert 29e6 < parts["vision encoder"] < 33e6
+    assert 2.0e6 < parts["vision encoder"] < 2.5e6       # the compact encoder (COMPACT_VISION)
+    out = subprocess.run([sys.executable, "-m", "cli.main", "inspect", "--preset", "smol-lmdrive",
+                          "--json"], capture_output=True, text=True, check=True).stdout
+    parts = {r["part"]: r["parameters"] for r in json.loads(out)["parts"]}
+    assert 29e6 < parts["vision encoder"] < 33e6         # LMDrive's encoder
 
 
 @pytest.mark.slow

@@ -75,7 +75,7 @@ def test_train_rerun_overwrites_only_its_own_files(trained, tmp_path, capsys):
     (["--source", "synthetic:x"], "bad seeds"),
     (["--source", "replay:/nonexistent/dir"], "not found"),
     (["--source", "carla:1"], "bad source"),
-    (["--frames", "2"], "--frames must be >= 8"),
+    (["--frames", "2"], "--frames must be in 8.."),
     (["--source", "synthetic:1000"], "also a training drive"),
     (["--lr", "inf"], "--lr must be in (0, 1]"),
     (["--minutes", "nan"], "--minutes must be in"),

@@ -221,16 +221,9 @@ def fit(model, cache: PerceptionCache, opts: PerceptionOptions, checkpoint: Path
     params = trainable(model) + list(heads.parameters())
     optim = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
     rng = np.random.default_rng(opts.seed)
-    step, history, evals = 0, [], []
-    if checkpoint is not None and checkpoint.is_file():
-        state = torch.load(checkpoint, weights_only=True)
-        if state["opts"] == asdict(opts):
-            model.load_state_dict(state["model"], strict=False)
-            heads.load_state_dict(state["heads"])
-            optim.load_state_dict(state["optim"])
-            step, history, evals = state["step"], state["history"], state["evals"]
-            rng = np.random.default_rng([opts.seed, step])
-            log(f"resumed at step {step} from {checkpoint}")
+    step, history, evals = _resume(checkpoint, opts, model, heads, optim, log)
+    if step:
+        rng = np.random.default_rng([opts.seed, step])
     cells = model.visual_encoder.lidar_backbone.point_pillar_net.pillar_cells
     t0 = time.perf_counter()
     while step < opts.steps:
@@ -254,13 +247,7 @@ def fit(model, cache: PerceptionCache, opts: PerceptionOptions, checkpoint: Path
             evals.append({"step": step, **evaluate(model, heads, holdout)})
             log(f"step {step}: held out {json.dumps(evals[-1])}")
         if checkpoint is not None and (step % opts.checkpoint_every == 0 or step == opts.steps):
-            from edge.files import AtomicFile
-            with AtomicFile(checkpoint) as tmp:
-                torch.save({"opts": asdict(opts),
-                            "model": {k: v for k, v in model.state_dict().items()
-                                      if k.split(".")[0] in PARTS},
-                            "heads": heads.state_dict(), "optim": optim.state_dict(),
-                            "step": step, "history": history, "evals": evals}, tmp.path)
+            _save(checkpoint, opts, model, heads, optim, step, history, evals)
     model.eval()
     heads.eval()
     for p in params:
@@ -269,6 +256,33 @@ def fit(model, cache: PerceptionCache, opts: PerceptionOptions, checkpoint: Path
               "options": asdict(opts), "final_losses": _mean(history[-50:]),
               "heldout": evals[-1] if evals else None, "evals": evals}
     return heads, report
+
+
+def _resume(checkpoint: Path | None, opts: PerceptionOptions, model, heads, optim, log
+            ) -> tuple[int, list, list]:
+    """(step, history, evals) from `checkpoint` when it was written with the same options;
+    (0, [], []) otherwise. The model's trained parts, the heads and the optimizer load."""
+    if checkpoint is None or not checkpoint.is_file():
+        return 0, [], []
+    state = torch.load(checkpoint, weights_only=True)
+    if state["opts"] != asdict(opts):
+        return 0, [], []
+    model.load_state_dict(state["model"], strict=False)
+    heads.load_state_dict(state["heads"])
+    optim.load_state_dict(state["optim"])
+    log(f"resumed at step {state['step']} from {checkpoint}")
+    return state["step"], state["history"], state["evals"]
+
+
+def _save(checkpoint: Path, opts: PerceptionOptions, model, heads, optim, step: int,
+          history: list, evals: list) -> None:
+    from edge.files import AtomicFile
+    with AtomicFile(checkpoint) as tmp:
+        torch.save({"opts": asdict(opts),
+                    "model": {k: v for k, v in model.state_dict().items()
+                              if k.split(".")[0] in PARTS},
+                    "heads": heads.state_dict(), "optim": optim.state_dict(),
+                    "step": step, "history": history, "evals": evals}, tmp.path)
 
 
 def _mean(rows: list[dict]) -> dict:
