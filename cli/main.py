@@ -15,13 +15,15 @@ COMMANDS = {
     "profile": ("cli.profile_cmd", "add_profile_parser", "profile_main"),
     "inspect": ("cli.inspect_cmd", "add_inspect_parser", "inspect_main"),
     "train": ("cli.train_cmd", "add_train_parser", "train_main"),
+    "serve": ("cli.serve_cmd", "add_serve_parser", "serve_main"),
 }
 SUMMARY = {
     "quantize": "export the model in stages and quantize them into a verified bundle",
     "run": "run the real-time planning + reasoning loop on a bundle",
     "profile": "measure a bundle against a target profile; exit 1 when a target is missed",
     "inspect": "parameter counts of a preset, or the manifest of a bundle",
-    "train": "fit the waypoint, end and reasoning heads on drives with ground truth",
+    "train": "train the perception stage or the heads on drives with ground truth",
+    "serve": "serve a bundle over gRPC as an alpasim egodriver policy (simulators)",
 }
 
 

@@ -10,5 +10,5 @@ tools="${TMPDIR:-/tmp}/dsdrive-edge-pip-tools"
 [ -x "$tools/bin/pip-compile" ] || { python3 -m venv "$tools" && "$tools/bin/pip" install -q 'pip-tools==7.7.0'; }
 "$tools/bin/pip-compile" --quiet --allow-unsafe --strip-extras --no-emit-find-links \
     --no-emit-index-url --build-deps-for editable \
-    --extra export --extra test --extra replay --extra plots --extra openvino \
+    --extra export --extra test --extra replay --extra plots --extra openvino --extra serve \
     -c requirements/pins.txt -o requirements/lock.txt pyproject.toml "$@"

@@ -219,6 +219,12 @@ class Loop:
         self._finish(rec, next_slot)
         return rec
 
+    def tick_now(self) -> TickRecord | None:
+        """One tick whose slot starts now: for a caller that is its own clock (a served
+        request, runtime.serve), with the reasoning slack of one period after it."""
+        self._slot = self.clock()
+        return self.tick()
+
     def _wait_for_slot(self) -> TickRecord:
         slot = self._slot
         now = self.clock()
