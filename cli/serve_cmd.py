@@ -33,6 +33,14 @@ def _err(msg: str) -> int:
     return 2
 
 
+def _say(msg: str) -> None:
+    """A status line; a closed stdout (the pipe's reader gone) never fails a request."""
+    try:
+        print(msg, flush=True)
+    except (OSError, ValueError):
+        pass
+
+
 def serve_main(args) -> int:
     from cli.prepare import SetupError, prepare
     from runtime import serve
@@ -51,12 +59,17 @@ def serve_main(args) -> int:
     log_f = open(args.log, "a", encoding="utf-8") if args.log else None
     lock = threading.Lock()
 
-    def log(row):
+    dropped = [0]
+
+    def log(row):                   # a full disk or a closed file loses lines, never a reply
         with lock:
-            log_f.write(json.dumps(row) + "\n")
-            log_f.flush()
+            try:
+                log_f.write(json.dumps(row) + "\n")
+                log_f.flush()
+            except (OSError, ValueError):
+                dropped[0] += 1
     driver = serve.make_driver(p.bundle, p.profile, p.stages, p.tokenizer, args.instruction,
-                               sessions, log if log_f else None, lambda m: print(m, flush=True))
+                               sessions, log if log_f else None, _say)
     try:
         server, port = serve.start(driver, args.host, args.port)
     except RuntimeError as e:
@@ -68,7 +81,10 @@ def serve_main(args) -> int:
         signal.signal(s, lambda *_: stop.set())
     stop.wait()
     server.stop(grace=10.0).wait()            # in-flight requests finish
-    print(json.dumps({"sessions": driver.summaries}), flush=True)
+    print(json.dumps({"sessions": driver.summaries, "log_lines_dropped": dropped[0]}), flush=True)
     if log_f:
-        log_f.close()
+        try:
+            log_f.close()
+        except OSError:
+            pass
     return 0
