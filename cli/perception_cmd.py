@@ -58,14 +58,16 @@ def perception_main(args) -> int:
     opts = replace(d, preset=args.preset, seeds=seeds, holdout=holdout, frames=frames,
                    stride=args.stride, out=Path(args.out), fit=fit,
                    threads=args.threads or d.threads)
+    from safetensors import SafetensorError
     from cli.train_cmd import ProgressBar
     bar = ProgressBar(sys.stderr)
     try:
         report = train_perception(opts, log=bar.log, status=bar.status)
     except TrainError as e:
         return _fail(str(e))
-    except (OSError, FileExistsError) as e:
-        return _fail(f"{e}", 1)
+    except (OSError, SafetensorError) as e:     # a full disk, ulimit -f, an unwritable folder
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        return _fail(f"cannot write {opts.out} or its checkpoint: {why}", 1)
     held = report.get("heldout") or {}
     print(f"held-out ({held.get('samples', 0)} samples): waypoint ADE {held.get('ade_probe_m')} m "
           f"from the Q-Former's tokens (constant velocity {held.get('ade_cv_m')} m); light "

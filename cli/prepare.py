@@ -52,25 +52,38 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
         _check_tokenizer(tokenizer, bundle, TokenizerError)
         source = open_source(source_spec, profile.loop.tick_hz)
     except (BundleError, TokenizerError, SourceError, ValueError, OSError) as e:
-        raise SetupError(str(e)) from None
+        raise SetupError(_with_memory(str(e), bundle_dir)) from None
     except MemoryError:
-        raise SetupError(_memory_line(bundle_dir)) from None
+        raise SetupError(memory_line(bundle_dir)) from None
     except RuntimeError as e:           # onnxruntime / OpenVINO allocation failures
         if "alloc" not in str(e).lower() and "memory" not in str(e).lower():
             raise
-        raise SetupError(_memory_line(bundle_dir)) from None
+        raise SetupError(memory_line(bundle_dir)) from None
     return Prepared(profile, bundle_dir, bundle, stages, errors, tokenizer, source, why)
 
 
-def _memory_line(bundle_dir: Path) -> str:
+def _with_memory(msg: str, bundle_dir: Path) -> str:
+    """`msg`, and the memory line where a backend failed under an address-space limit
+    (ulimit -v): onnxruntime says MemoryError or bad_alloc, OpenVINO often only 'Exception'."""
+    import resource
+    limited = resource.getrlimit(resource.RLIMIT_AS)[0] != resource.RLIM_INFINITY
+    if not limited and not any(w in msg for w in ("MemoryError", "bad_alloc")):
+        return msg
+    return f"{msg}; {memory_line(bundle_dir)}"
+
+
+def memory_line(bundle_dir: Path) -> str:
     """One line: the memory the bundle needs, against this process's address-space limit."""
     import resource
     need = sum(f.stat().st_size for f in bundle_dir.iterdir() if f.is_file()) / 2**20
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     limit = "unlimited" if soft == resource.RLIM_INFINITY else f"{soft / 2**20:.0f} MB"
+    # the runtimes' libraries, thread stacks and arenas reserve address space well past the
+    # files: the 312 MB smol bundle fails at 1.6 GB (ulimit -v) and runs at 2.4 GB, the
+    # 38 MB tiny one fails at 0.9 GB and runs at 1.2 GB
     return (f"not enough memory to open the bundle {bundle_dir}: its files are {need:.0f} MB "
-            f"and the runtime needs about twice that while the stages load; this process may "
-            f"use {limit} (ulimit -v)")
+            f"and the runtime needs more address space than that (the tiny bundle runs at "
+            f"1.2 GB, the default smol one at 2.4 GB); this process may use {limit} (ulimit -v)")
 
 
 def _check_tokenizer(tok, bundle, error) -> None:

@@ -315,9 +315,15 @@ def _run_main(args, signals: SignalStop) -> int:
 
     status = StatusLine(out, profile.loop.tick_hz, bundle.config.reasoning.max_new_tokens,
                         quiet=args.quiet)
-    loop = build_loop(bundle, profile, stages, source, tokenizer,
-                      LoopOptions(reasoning=not args.no_reasoning, frame_feed=True,
-                                  observers=(status,)))
+    try:
+        loop = build_loop(bundle, profile, stages, source, tokenizer,
+                          LoopOptions(reasoning=not args.no_reasoning, frame_feed=True,
+                                      observers=(status,)))
+    except (MemoryError, RuntimeError) as e:    # "can't start new thread" under ulimit -v
+        if not isinstance(e, MemoryError) and "thread" not in str(e):
+            raise
+        from cli.prepare import memory_line
+        return _err(f"{e}; {memory_line(bundle_dir)}")
     signals.attach(loop)
     try:
         return _run_loop(args, loop, profile, bundle, status, out, note)

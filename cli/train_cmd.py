@@ -160,6 +160,7 @@ def train_main(args) -> int:
     opts = TrainOptions(preset=args.preset, sources=sources, holdout=holdout,
                         out=Path(args.out), frames=args.frames, answers=args.answers,
                         threads=args.threads, fit=fit, bridge=bridge)
+    from safetensors import SafetensorError
     bar = ProgressBar(sys.stderr)
     try:
         result = train(opts, log=bar.log, status=bar.status)
@@ -167,9 +168,10 @@ def train_main(args) -> int:
         return _fail(str(e), 2)
     except TrainingDataError as e:
         return _fail(str(e), 1)
-    except OSError as e:                # the checkpoint or report cannot be written (a full
-        return _fail(f"cannot write {args.out} or its report: {e.strerror or e}; nothing "
-                     f"was left half-written", 1)
+    except (OSError, SafetensorError) as e:     # the checkpoint or report cannot be written
+        why = getattr(e, "strerror", None) or str(e).splitlines()[0]    # (a full disk, ulimit -f)
+        return _fail(f"cannot write {args.out} or its report: {why}; nothing was left "
+                     f"half-written", 1)
     r = result.report
     plan, held = r["heldout"]["planning"], r["heldout"]
     ans = held["answers"] or {}

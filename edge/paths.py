@@ -35,6 +35,8 @@ def output_problem(option: str, path: str | os.PathLike, inputs=()) -> str | Non
         st = os.stat(path)
     except FileNotFoundError:
         st = None
+    except NotADirectoryError:
+        return f"{where}: a folder on its path is not a directory"
     except OSError as e:
         return f"{where}: cannot use it ({e.strerror or e})"
     if st is not None and stat.S_ISDIR(st.st_mode):
@@ -48,7 +50,8 @@ def output_problem(option: str, path: str | os.PathLike, inputs=()) -> str | Non
             continue
         root = src.resolve()
         if target == root or root in target.parents:
-            kind = "the input" if not root.is_dir() else "inside the input"
+            kind = ("the input" if not root.is_dir() else "inside the bundle directory"
+                    if (root / "manifest.json").is_file() else "inside the input")
             return f"{where}: {kind} {src}; write it elsewhere"
         if st is None:
             continue

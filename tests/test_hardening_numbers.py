@@ -46,7 +46,7 @@ def test_run_refuses_a_bad_stop_number(flags, words, bundle, capsys):
 @pytest.mark.parametrize("flags, words", [
     (["--ticks", "0"], "--ticks must be in 1.."),
     (["--ticks", str(10**9)], "--ticks must be in 1.."),
-    (["--warmup-ticks", "-1"], "--warmup-ticks in 0.."),
+    (["--warmup-ticks", "-1"], "--warmup-ticks must be in 0.."),
 ])
 def test_profile_refuses_a_bad_tick_count(flags, words, bundle, capsys):
     rc = main(["profile", "--profile", "cpu-2core", "--bundle", str(bundle), *flags])

@@ -103,7 +103,8 @@ def test_row04_a_corrupt_cache_entry_is_recomputed(tmp_path, tiny_model, tokeniz
 
 
 @pytest.mark.parametrize("field, value, words", [
-    ("x", float("nan"), "'x' must be a finite number"),
+    ("x", float("nan"), "NaN is not a number JSON allows"),     # the strict JSON reader
+    ("x", "3", "'x' must be a finite number"),
     ("speed", "fast", "'speed' must be a finite number"),
     ("speed", True, "'speed' must be a finite number"),
     ("instruction", 3, "'instruction' must be a string"),
@@ -133,8 +134,9 @@ def test_row05_train_refuses_a_nan_pose_in_one_line(tmp_path, replay):
     d = _copy_replay(replay, tmp_path / "r")
     m = d / "measurements" / "0003.json"
     m.write_text(m.read_text().replace('"x": ', '"x": NaN, "_x": ', 1))
+    held = _copy_replay(replay, tmp_path / "held")
     r = _cli(["train", "--preset", "tiny", "--source", f"replay:{d}", "--holdout",
-              f"replay:{d}", "--out", str(tmp_path / "h.safetensors")])
+              f"replay:{held}", "--out", str(tmp_path / "h.safetensors")])
     assert r.returncode in (1, 2) and "0003.json" in _one_line(r.stderr)
     assert not (tmp_path / "h.safetensors").exists()
 
@@ -177,6 +179,24 @@ def test_row07_sighup_ends_run_like_sigterm(tmp_path, tiny_fp32_bundle):
     assert lines and all(json.loads(ln) for ln in lines)           # whole lines only
 
 
+@pytest.mark.parametrize("limit_mb", [700, 900, 1600])
+def test_row12_run_under_an_address_space_limit_is_one_line(tiny_fp32_bundle, limit_mb):
+    """Under `ulimit -v`: the run works (rc 0) or says in one line what the bundle needs
+    against the limit (rc 2); never a traceback."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (limit_mb * 2**20, limit_mb * 2**20))
+    p = subprocess.run(CLI + ["run", "--profile", "orin", "--bundle", str(tiny_fp32_bundle),
+                              "--ticks", "2"], cwd=ROOT, preexec_fn=limit, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode in (0, 2), p.stderr[-2000:]
+    assert "Traceback" not in p.stderr, p.stderr[-2000:]
+    if p.returncode == 2:
+        assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+        assert "ulimit -v" in p.stderr and f"{limit_mb} MB" in p.stderr, p.stderr
+
+
 def test_row08_sigterm_during_quantize_leaves_no_temporary(tmp_path):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
@@ -207,17 +227,19 @@ def test_row10_train_that_cannot_write_says_so_in_one_line(tmp_path):
                        timeout=600, preexec_fn=small_files,
                        env={**os.environ, "DSDRIVE_EDGE_HOME": str(tmp_path / "home")})
     assert r.returncode in (1, 2), r.stderr
-    _one_line(r.stderr)
+    # the progress lines, then one line saying why (no traceback)
+    assert "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("dsdrive-edge train: cannot write"), r.stderr
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.endswith(".part")]
 
 
 @pytest.mark.parametrize("argv, words", [
     (["train", "--threads", "100000", "--out", "x.safetensors"], "--threads must be in 1..256"),
-    (["train", "--frames", "1000000000", "--out", "x.safetensors"], "--frames: must be in"),
-    (["train", "--batch", "0", "--out", "x.safetensors"], "--batch: must be in"),
+    (["train", "--frames", "1000000000", "--out", "x.safetensors"], "--frames must be in"),
+    (["train", "--batch", "0", "--out", "x.safetensors"], "--batch must be in"),
     (["train", "--source", "synthetic:0-999999999", "--out", "x.safetensors"], "seeds"),
-    (["run", "--profile", "cpu-2core", "--ticks", "0"], "--ticks: must be in"),
-    (["profile", "--profile", "cpu-2core", "--ticks", "2000000"], "--ticks: must be in"),
+    (["run", "--profile", "cpu-2core", "--ticks", "0"], "--ticks must be in"),
+    (["profile", "--profile", "cpu-2core", "--ticks", "2000000"], "--ticks must be in"),
 ])
 def test_row11_count_options_have_upper_bounds(argv, words):
     r = _cli(argv, timeout=120)

@@ -297,14 +297,15 @@ STATUS = re.compile(r"^tick +(\d+) +plan ", re.M)
 SUMMARY = re.compile(r"^ticks (\d+) \([\d.]+ s\): planned (\d+), held (\d+), safe stop (\d+);", re.M)
 
 
-def _start(bundle: Path, tmp_path: Path, *args, stdout=subprocess.PIPE) -> subprocess.Popen:
+def _start(bundle: Path, tmp_path: Path, *args, stdout=subprocess.PIPE,
+           preexec_fn=None) -> subprocess.Popen:
     prof = fast_profile(tmp_path, tick_hz="5.0", planning_deadline_ms_p99="200.0",
                         reasoning_every_ticks="3")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "DSDRIVE_EDGE_HOME": str(tmp_path / "home")}
     cmd = [sys.executable, "-m", "cli.main", "run", "--profile", prof, "--bundle", str(bundle),
            *args]
     return subprocess.Popen(cmd, stdout=stdout, stderr=subprocess.PIPE, env=env, cwd=ROOT,
-                            text=True)
+                            text=True, preexec_fn=preexec_fn)
 
 
 def _wait_lines(path: Path, n: int, proc: subprocess.Popen, timeout: float = 120.0) -> None:
@@ -340,16 +341,19 @@ def _check_run(out: str, rows: list[dict] | None) -> int:
 @pytest.mark.parametrize("fault", ["SIGINT", "SIGTERM", "full-disk"])
 def test_signal_or_full_disk_during_run_leaves_log_summary_and_controls(fault, bundle, tmp_path):
     """Before: SIGTERM was rc -15 with no summary and a log 2 ticks behind stdout;
-    --log /dev/full ended the loop at tick 10 (`failed at tick 10: OSError`)."""
+    --log /dev/full ended the loop at tick 10 (`failed at tick 10: OSError`). The full disk
+    is a file-size limit of 0 bytes (ulimit -f 0: every write to a file fails with EFBIG;
+    Python ignores SIGXFSZ), since a device as --log is refused (hardening round 3, row 13)."""
+    import resource
     log = tmp_path / "ticks.jsonl"
     if fault == "full-disk":
-        if not os.path.exists("/dev/full"):
-            pytest.skip("no /dev/full here")
-        proc = _start(bundle, tmp_path, "--ticks", "12", "--log", "/dev/full")
+        def no_space():
+            resource.setrlimit(resource.RLIMIT_FSIZE, (0, resource.RLIM_INFINITY))
+        proc = _start(bundle, tmp_path, "--ticks", "12", "--log", str(log), preexec_fn=no_space)
         out, err = proc.communicate(timeout=300)
         assert proc.returncode == 0, (out, err)
         assert _check_run(out, None) == 12
-        assert "12 observer calls failed, controls went on (--log: OSError: [Errno 28]" in out
+        assert "12 observer calls failed, controls went on (--log: OSError: [Errno 27]" in out
         assert "note: observer --log failed at tick 0" in out
         return
     proc = _start(bundle, tmp_path, "--seconds", "120", "--log", str(log))

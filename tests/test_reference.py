@@ -98,12 +98,15 @@ def test_inspect_smol_counts():
 
 @pytest.mark.slow
 def test_smol_one_frame(tokenizer):
-    """smol with the real SmolLM2 backbone: the shapes of MODEL_SPEC on one frame."""
+    """smol with the real SmolLM2 backbone and the shipped perception weights: the shapes
+    of MODEL_SPEC on one frame."""
     from edge.config import SMOL
-    from edge.model.build import build_model
+    from edge.model.build import build_model, shipped_weights
     from world.source import SyntheticSource
     model, prov = build_model(SMOL)
-    assert prov["backbone"].startswith("gguf:") and prov["vision"] == "untrained (seed 0)"
+    assert prov["backbone"].startswith("gguf:")
+    shipped = "perception" in shipped_weights("smol")
+    assert prov["vision"].startswith("safetensors:") == shipped, prov["vision"]
     frame = next(iter(SyntheticSource(seed=1)))
     s = _sensors(frame, vision=SMOL.vision)
     with torch.no_grad():

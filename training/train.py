@@ -36,7 +36,7 @@ DEFAULT_HOLDOUT = ("synthetic:1000",)     # held-out drives, never trained on
 # The fit's schedule per preset when not given (`train --steps / --minutes`): optimizer
 # steps and the fitting time budget in minutes (None: no budget).
 FIT_SCHEDULE: dict[str, tuple[int, float | None]] = {
-    "tiny": (120, None), "smol": (300, 10.0), "llama-1b": (120, 10.0)}
+    "tiny": (120, None), "smol": (300, 10.0), "smol-lmdrive": (300, 10.0), "llama-1b": (120, 10.0)}
 
 
 def default_fit(preset: str, **changes) -> FitOptions:
