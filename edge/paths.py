@@ -63,7 +63,8 @@ def output_problem(option: str, path: str | os.PathLike, inputs=()) -> str | Non
             except OSError:
                 continue
             if (b.st_dev, b.st_ino) == (st.st_dev, st.st_ino):
-                return f"{where}: is the input file {f} (a link to it); write it elsewhere"
+                what = "bundle" if (root / "manifest.json").is_file() else "input"
+                return f"{where}: is the {what} file {f} (a link to it); write it elsewhere"
     base = path.parent
     while not os.path.lexists(base) and base != base.parent:
         base = base.parent
