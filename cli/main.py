@@ -6,6 +6,7 @@ never pull in torch. Library code raises; only this layer turns errors into exit
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # command -> (module, parser builder, entry point); entry points return an exit code.
@@ -44,6 +45,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dsdrive-edge: unknown command {cmd!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     mod_name, add_parser, entry = COMMANDS[cmd]
+    if cmd in ON_DEVICE:
+        # The loop does no BLAS work of its own; OpenBLAS (numpy's, and scipy's that numba
+        # loads) would otherwise start a thread a core to compete with the stages.
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     mod = importlib.import_module(mod_name)
     from cli.args import OneLineParser
     parser = OneLineParser(prog="dsdrive-edge")
@@ -62,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+ON_DEVICE = ("run", "profile", "serve")
 LONG_JOBS = ("quantize", "train")      # run and profile handle their own signals
 
 

@@ -27,6 +27,10 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
     """Load the profile, verify the bundle, open its sessions, run the golden check,
     open the source: everything `run` and `profile` need before the loop. SetupError."""
     from edge.paths import default_bundle_dir
+    bundle_dir = Path(bundle_arg) if bundle_arg else default_bundle_dir()
+    problem = address_space_problem(bundle_dir)
+    if problem:
+        raise SetupError(problem)
     from world.source import SourceError, open_source
     from edge.tokenizer import Tokenizer, TokenizerError
     from runtime.bundle import BundleError, load_bundle
@@ -40,17 +44,19 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
             profile = load_profile(profile_name)
     except ProfileError as e:
         raise SetupError(str(e)) from None
-    bundle_dir = Path(bundle_arg) if bundle_arg else default_bundle_dir()
     if not bundle_arg and not bundle_dir.exists():
         raise SetupError(f"no bundle at {bundle_dir}; build the default one with "
                          f"`dsdrive-edge quantize`")
     try:
         bundle = load_bundle(bundle_dir)
-        stages = BundleStages(bundle, profile)
-        errors = golden_check(bundle, stages)
+        # the tokenizer before the sessions: its Rust library aborts the process (SIGABRT,
+        # no Python error) when an allocation fails, as it did at 800 MB of ulimit -v
         tokenizer = Tokenizer.from_file(bundle.tokenizer_path)
         _check_tokenizer(tokenizer, bundle, TokenizerError)
+        stages = BundleStages(bundle, profile)
+        errors = golden_check(bundle, stages)
         source = open_source(source_spec, profile.loop.tick_hz)
+        _check_headroom()
     except (BundleError, TokenizerError, SourceError, ValueError, OSError) as e:
         raise SetupError(_with_memory(str(e), bundle_dir)) from None
     except MemoryError:
@@ -62,12 +68,63 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
     return Prepared(profile, bundle_dir, bundle, stages, errors, tokenizer, source, why)
 
 
+# Address space (ulimit -v) the runtime needs, MB: its libraries (numba's LLVM, onnxruntime,
+# OpenVINO, BLAS), thread stacks and arenas, plus a multiple of the bundle's files. Measured
+# with `run --ticks 2` under ulimit -v: the 38 MB tiny bundle runs at 1.2 GB, the 312 MB
+# smol one at 2.4 GB. Below that the libraries fail while they load, and several do it in
+# ways no Python code can catch: glibc's "cannot allocate memory for thread-local data:
+# ABORT", LLVM's "out of memory" abort, OpenBLAS spinning forever on a failed buffer, the
+# Rust tokenizer's abort. So a limit under the need is refused before any of them load.
+BASE_NEED_MB = 1100
+NEED_PER_FILE_MB = 4.5
+
+
+def bundle_files_mb(bundle_dir: Path) -> float | None:
+    try:
+        return sum(f.stat().st_size for f in bundle_dir.iterdir() if f.is_file()) / 2**20
+    except OSError:
+        return None
+
+
+def address_space_problem(bundle_dir: Path) -> str | None:
+    """The memory line when this process's address-space limit is under what the bundle
+    needs (BASE_NEED_MB + NEED_PER_FILE_MB per MB of its files); None otherwise, or when the
+    bundle cannot be sized (loading it will say why)."""
+    import resource
+    soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    files = bundle_files_mb(bundle_dir)
+    if soft == resource.RLIM_INFINITY or files is None:
+        return None
+    need = BASE_NEED_MB + NEED_PER_FILE_MB * files
+    if soft / 2**20 >= need:
+        return None
+    return memory_line(bundle_dir)
+
+
+HEADROOM_MB = 64     # address space the loop must still have once everything is open
+
+
+def _check_headroom() -> None:
+    """MemoryError unless HEADROOM_MB more of address space can be mapped: with the sessions
+    open and their arenas grown by the golden run, a tick's allocations (the tokenizer's, the
+    frame's) must not meet the limit mid-drive, where the Rust tokenizer aborts."""
+    import mmap
+    try:
+        mmap.mmap(-1, HEADROOM_MB * 2**20).close()
+    except OSError:
+        raise MemoryError from None
+
+
 def _with_memory(msg: str, bundle_dir: Path) -> str:
-    """`msg`, and the memory line where a backend failed under an address-space limit
-    (ulimit -v): onnxruntime says MemoryError or bad_alloc, OpenVINO often only 'Exception'."""
+    """`msg`, and the memory line where a backend failed for memory: onnxruntime says
+    MemoryError or bad_alloc; under an address-space limit (ulimit -v) OpenVINO often says
+    only 'Exception'. A bundle that is not there or not whole stays its own one line."""
     import resource
     limited = resource.getrlimit(resource.RLIMIT_AS)[0] != resource.RLIM_INFINITY
-    if not limited and not any(w in msg for w in ("MemoryError", "bad_alloc")):
+    low = msg.lower()
+    for_memory = any(w in low for w in ("memoryerror", "bad_alloc", "alloc", "out of memory"))
+    backend = any(w in low for w in ("onnxruntime", "openvino", "exception"))
+    if not (for_memory or (limited and backend)):
         return msg
     return f"{msg}; {memory_line(bundle_dir)}"
 
@@ -75,15 +132,17 @@ def _with_memory(msg: str, bundle_dir: Path) -> str:
 def memory_line(bundle_dir: Path) -> str:
     """One line: the memory the bundle needs, against this process's address-space limit."""
     import resource
-    need = sum(f.stat().st_size for f in bundle_dir.iterdir() if f.is_file()) / 2**20
+    files = bundle_files_mb(bundle_dir)
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     limit = "unlimited" if soft == resource.RLIM_INFINITY else f"{soft / 2**20:.0f} MB"
-    # the runtimes' libraries, thread stacks and arenas reserve address space well past the
-    # files: the 312 MB smol bundle fails at 1.6 GB (ulimit -v) and runs at 2.4 GB, the
-    # 38 MB tiny one fails at 0.9 GB and runs at 1.2 GB
-    return (f"not enough memory to open the bundle {bundle_dir}: its files are {need:.0f} MB "
-            f"and the runtime needs more address space than that (the tiny bundle runs at "
-            f"1.2 GB, the default smol one at 2.4 GB); this process may use {limit} (ulimit -v)")
+    if files is None:
+        return (f"not enough memory to open the bundle {bundle_dir} (its files' size is "
+                f"unknown); this process may use {limit} (ulimit -v)")
+    need = BASE_NEED_MB + NEED_PER_FILE_MB * files
+    return (f"not enough memory to open the bundle {bundle_dir}: its files are {files:.0f} MB "
+            f"and the runtime needs about {need:.0f} MB of address space for them "
+            f"(the libraries, threads and arenas reserve more than the files); this process "
+            f"may use {limit} (ulimit -v)")
 
 
 def _check_tokenizer(tok, bundle, error) -> None:

@@ -277,7 +277,6 @@ def run_main(args) -> int:
 def _run_main(args, signals: SignalStop) -> int:
     from cli.prepare import SetupError, host_note, prepare
     from edge.paths import default_bundle_dir
-    from runtime.loop import LoopOptions, build_loop
 
     out = Out(sys.stdout)
     say = (lambda *a: None) if args.quiet else out.say
@@ -294,6 +293,7 @@ def _run_main(args, signals: SignalStop) -> int:
         p = prepare(args.profile, args.bundle, args.source)
     except SetupError as e:
         return _err(str(e))
+    from runtime.loop import LoopOptions, build_loop
     profile, bundle, bundle_dir, stages = p.profile, p.bundle, p.bundle_dir, p.stages
     errors, tokenizer, source = p.golden_errors, p.tokenizer, p.source
     if p.profile_why:

@@ -146,7 +146,11 @@ def session_options(ort, intra_threads: int | None = None, inter_threads: int = 
     so.inter_op_num_threads = inter_threads
     so.enable_mem_pattern = fixed_shapes
     so.enable_cpu_mem_arena = True
-    so.log_severity_level = 3
+    # Fatal only: onnxruntime's own error lines (an allocation failing while a session is
+    # created, say) reach stderr in colour beside our one-line reason; every error it has
+    # also comes back as an exception, which we report.
+    so.log_severity_level = 4
+    ort.set_default_logger_severity(4)
     # The four stages run one after another on the same cores: a pool left spinning
     # after its run competes with the next stage's threads.
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")

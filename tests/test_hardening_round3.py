@@ -179,10 +179,13 @@ def test_row07_sighup_ends_run_like_sigterm(tmp_path, tiny_fp32_bundle):
     assert lines and all(json.loads(ln) for ln in lines)           # whole lines only
 
 
-@pytest.mark.parametrize("limit_mb", [700, 900, 1600])
+@pytest.mark.parametrize("limit_mb", [700, 800, 950, 1100, 1600])
 def test_row12_run_under_an_address_space_limit_is_one_line(tiny_fp32_bundle, limit_mb):
     """Under `ulimit -v`: the run works (rc 0) or says in one line what the bundle needs
-    against the limit (rc 2); never a traceback."""
+    against the limit (rc 2); never a traceback, never an abort. Under the need the libraries
+    fail as they load, some uncatchably (CI saw onnxruntime's own log line at 700 MB; here
+    800 MB aborted in the Rust tokenizer, 950 in LLVM, 1100 in glibc, 1000 hung in OpenBLAS):
+    the tiny bundle needs ~1.27 GB, so each limit here under it is refused before they load."""
     import resource
 
     def limit():
@@ -192,9 +195,27 @@ def test_row12_run_under_an_address_space_limit_is_one_line(tiny_fp32_bundle, li
                        text=True, timeout=300)
     assert p.returncode in (0, 2), p.stderr[-2000:]
     assert "Traceback" not in p.stderr, p.stderr[-2000:]
+    from cli.prepare import BASE_NEED_MB, NEED_PER_FILE_MB, bundle_files_mb
+    if limit_mb < BASE_NEED_MB + NEED_PER_FILE_MB * bundle_files_mb(tiny_fp32_bundle):
+        assert p.returncode == 2, p.stderr
     if p.returncode == 2:
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr
         assert "ulimit -v" in p.stderr and f"{limit_mb} MB" in p.stderr, p.stderr
+
+
+def test_row12_missing_bundle_under_a_limit_is_its_own_line(tmp_path):
+    """A bundle that is not there, under `ulimit -v`, says so: no memory line (the CI
+    host's first try at this summed the files of a directory that did not exist)."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (900 * 2**20, 900 * 2**20))
+    p = subprocess.run(CLI + ["run", "--profile", "orin", "--bundle", str(tmp_path / "none"),
+                              "--ticks", "2"], cwd=ROOT, preexec_fn=limit, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert p.stderr.strip().splitlines() == [
+        f"dsdrive-edge run: {tmp_path / 'none'}: no bundle directory there"], p.stderr
 
 
 def test_row08_sigterm_during_quantize_leaves_no_temporary(tmp_path):
