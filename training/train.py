@@ -19,6 +19,7 @@ import torch
 
 from edge.config import DEFAULT_PRESET, get_preset
 from training.bridge import BridgeFitOptions, fill_context, fit_bridge
+from training.end_head import EndFitOptions, end_metrics, end_rows, fit_end_head
 from training.features import cache_dir, load_samples, parse_sources
 from training.fit import Dataset, FitOptions, fit
 
@@ -59,6 +60,7 @@ class TrainOptions:
     answers: int = 20                 # held-out key frames decoded greedily
     fit: FitOptions | None = None     # the reasoning head; None: default_fit(preset)
     bridge: BridgeFitOptions = field(default_factory=BridgeFitOptions)   # llm_proj + planning
+    end: EndFitOptions | None = field(default_factory=EndFitOptions)   # the end head refit
     threads: int = 1                  # torch threads
 
 
@@ -208,6 +210,30 @@ def _fit_all(model, tokenizer, cfg, opts: TrainOptions, fit_opts: FitOptions, sa
     return plan_losses, losses, data, held, (t_bridge, t_fit)
 
 
+def refit_end(model, cfg, opts: EndFitOptions | None, train_s, held_s, log, status) -> dict:
+    """The end head fitted afresh on episode and one-frame rows (training.end_head), when
+    opts is given; -> the held-out end-flag metrics at the loop's threshold (before and
+    after when refitted)."""
+    th = cfg.history.end_threshold
+    held_rows = end_rows(model, held_s, lambda i, n: status(f"end rows: held-out episode {i}/{n}"))
+    before = end_metrics(model, held_rows, th)
+    if opts is None:
+        return {"refit": False, "heldout": before}
+    rows = end_rows(model, train_s, lambda i, n: status(f"end rows: episode {i}/{n}"))
+    losses = fit_end_head(model, rows, opts, lambda s, n, l: status(
+        f"end head step {s}/{n}  loss {l:.3f}"))
+    after = end_metrics(model, held_rows, th)
+    log(f"fit end head on {len(rows.end)} rows ({int(rows.single.sum())} one-frame): "
+        f"held-out one-frame false fires {_pct(before['one_frame_false_fire'])} -> "
+        f"{_pct(after['one_frame_false_fire'])}")
+    return {"refit": True, "loss_first": losses[0], "loss_last": losses[-1],
+            "heldout_before": before, "heldout": after}
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}%"
+
+
 def _last10(losses: list[dict]) -> dict:
     return {k: float(np.mean([l[k] for l in losses[-10:]])) for k in losses[0]}
 
@@ -246,11 +272,15 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
     plan_losses, losses, data, held, t_fits = _fit_all(model, tokenizer, cfg, opts, fit_opts,
                                                        (train_s, held_s), log, status)
     t_bridge, t_fit = t_fits
+    t0 = time.perf_counter()
+    end_report = refit_end(model, cfg, opts.end, train_s, held_s, log, status)
+    t_end = time.perf_counter() - t0
     last10 = _last10(losses)
     plan_last10 = _last10(plan_losses)
 
     t0 = time.perf_counter()
     heldout = _heldout_metrics(model, held, tokenizer, opts.answers)
+    heldout["end_flag"] = end_report
     t_eval = time.perf_counter() - t0
     meta = {"preset": cfg.name, "trained": ",".join(TRAINED_PARTS),
             "seeded": ",".join(FROZEN_PARTS) + ",visual_encoder",
@@ -265,10 +295,12 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
         "frames_per_drive": opts.frames, "samples": {"train": len(data), "holdout": len(held)},
         "fit": asdict(fit_opts), "bridge_fit": asdict(opts.bridge), "steps": len(losses),
         "planning_steps": len(plan_losses),
+        "end_fit": asdict(opts.end) if opts.end else None,
         "loss": {"first": _combined(plan_losses[0], losses[0], fit_opts),
                  "last10_mean": _combined(plan_last10, last10, fit_opts)},
         "heldout": heldout, "weights": meta,
         "seconds": {"features": t_features, "fit_planning": t_bridge, "fit": t_fit,
+                    "fit_end": t_end,
                     "eval": t_eval,
                     "total": time.perf_counter() - t_all},
     }
