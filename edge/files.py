@@ -157,20 +157,27 @@ class StrictJsonError(ValueError):
     float64, nesting past the limit (one line)."""
 
 
-def _json_depth(text: str) -> int:
-    """Deepest [ / { nesting outside strings (counted before parsing)."""
+def max_nesting(text: str, quotes: str = '"', comment: str | None = None) -> int:
+    """Deepest [ / { nesting outside strings and comments, counted before parsing so that a
+    deeply nested file cannot exhaust the parser. A backslash escapes within "..." (JSON's
+    and TOML's basic strings); '...' (TOML's literal strings) has no escapes. TOML's
+    triple-quoted strings come out right by parity (three quotes open, close, open)."""
     depth = best = 0
-    in_str = escaped = False
+    quote, escaped, in_comment = None, False, False
     for ch in text:
-        if in_str:
+        if in_comment:
+            in_comment = ch != "\n"
+        elif quote:
             if escaped:
                 escaped = False
-            elif ch == "\\":
+            elif ch == "\\" and quote == '"':
                 escaped = True
-            elif ch == '"':
-                in_str = False
-        elif ch == '"':
-            in_str = True
+            elif ch == quote:
+                quote = None
+        elif ch in quotes:
+            quote = ch
+        elif ch == comment:
+            in_comment = True
         elif ch in "[{":
             depth += 1
             best = max(best, depth)
@@ -186,7 +193,7 @@ def loads_strict(text: str, max_depth: int = 32):
     ValueError)."""
     import json
     import math as _math
-    if _json_depth(text) > max_depth:
+    if max_nesting(text) > max_depth:
         raise StrictJsonError(f"nested deeper than {max_depth} levels")
 
     def pairs(items):

@@ -408,28 +408,6 @@ MAX_PROFILE_BYTES = 1 << 16        # a profile is ~3 KB
 MAX_TOML_DEPTH = 8                 # tables in tables: a profile has 3 levels
 
 
-def _depth(text: bytes) -> int:
-    """The deepest bracket / brace nesting of a TOML text (inline tables and arrays),
-    counted before parsing so that a deeply nested file cannot exhaust the parser.
-    Strings and comments are skipped."""
-    depth = best = 0
-    for line in text.decode("utf-8", "replace").splitlines():
-        quote = None
-        for ch in line:
-            if quote:
-                quote = None if ch == quote else quote
-            elif ch in "\"'":
-                quote = ch
-            elif ch == "#":
-                break
-            elif ch in "[{":
-                depth += 1
-                best = max(best, depth)
-            elif ch in "]}":
-                depth -= 1
-    return best
-
-
 def load_profile(name_or_path: str) -> Profile:
     """Load and validate a profile: a shipped name (`orin`) or a path to a .toml file.
 
@@ -456,7 +434,8 @@ def load_profile(name_or_path: str) -> Profile:
         where, name = f"profiles/{name_or_path}.toml", name_or_path
         text = res.read_bytes()
         path = res
-    if _depth(text) > MAX_TOML_DEPTH:
+    from edge.files import max_nesting
+    if max_nesting(text.decode("utf-8", "replace"), "\"'", "#") > MAX_TOML_DEPTH:
         raise ProfileError(f"{where}: nested deeper than {MAX_TOML_DEPTH} levels")
     try:
         data = tomllib.loads(text.decode("utf-8"))

@@ -281,3 +281,18 @@ def test_row13_duplicate_keys_and_deep_nesting_are_refused():
             load_profile(str(deep))
     finally:
         deep.unlink()
+
+
+def test_row13_nesting_is_counted_outside_strings_and_comments():
+    """One scanner for JSON and TOML (edge.files.max_nesting): brackets in strings (an
+    escaped quote does not end one), in TOML comments and in triple-quoted strings do not
+    count."""
+    from edge.files import max_nesting
+    assert max_nesting('{"a": [1, {"b": "[[[["}]}') == 3
+    assert max_nesting('{"a": "\\"[[[[\\" ["}') == 1
+    toml = ('a = "x # [[" # [[[[\n'
+            "b = [[1], 'lit\\' ]\n"
+            'c = """ [[ \\" [[ """\n'
+            "[t]\n")
+    assert max_nesting(toml, "\"'", "#") == 2
+    assert max_nesting("# [[[[[[\n[t]", "\"'", "#") == 1
