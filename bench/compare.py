@@ -223,7 +223,7 @@ def _median_call(fn, reps: int) -> float:
 
 
 def ours_worker(bundle_dir: str, frames: int, window: int, threads: int, reps: int) -> dict:
-    """(2)+(3) for one bundle, in its own process: the real Loop (run_cli.prepare: profile,
+    """(2)+(3) for one bundle, in its own process: the real Loop (runtime.prepare: profile,
     verified bundle, sessions, golden check), then the backbone/reason steps alone."""
     import dataclasses
 
@@ -231,7 +231,7 @@ def ours_worker(bundle_dir: str, frames: int, window: int, threads: int, reps: i
     from runtime.kvcache import KVCache
     from runtime.loop import LoopOptions, build_loop
     from runtime.profiler import Collector
-    from cli.prepare import prepare
+    from runtime.prepare import prepare
     from edge.contract import stage_specs
     tmp = Path(tempfile.mkdtemp(prefix="dsdrive-compare-"))
     t0 = time.perf_counter()

@@ -82,7 +82,7 @@ def make_parents(paths: dict[str, list[Path]]) -> None:
 
 
 def profile_main(args) -> int:
-    from cli.prepare import SetupError, host_note, prepare
+    from runtime.prepare import SetupError, host_note, prepare
     from runtime.loop import LoopOptions, build_loop
     from runtime.profiler import Collector, count_stages
 

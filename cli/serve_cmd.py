@@ -42,7 +42,7 @@ def _say(msg: str) -> None:
 
 
 def serve_main(args) -> int:
-    from cli.prepare import SetupError, prepare
+    from runtime.prepare import SetupError, prepare
     from runtime import serve
     if not serve.available():
         return _err(f"serve needs carla-driver-interface ({serve.INSTALL})")

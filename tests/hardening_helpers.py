@@ -12,7 +12,7 @@ from pathlib import Path
 
 from runtime.loop import Loop, LoopOptions
 from runtime.testing import FakeClock
-from cli.run_cmd import JsonLog
+from runtime.console import JsonLog
 from runtime.testing import FakeStages, FaultyStages
 from tests.test_loop import CFG, cheap_preprocess, fixed_rss, profile
 
@@ -40,7 +40,7 @@ def hloop(source, stages=None, clock=None, prof=None, preprocess=cheap_preproces
 
 
 class Logged:
-    """The loop's ticks as `run --log FILE` writes them (cli.run_cmd.JsonLog)."""
+    """The loop's ticks as `run --log FILE` writes them (runtime.console.JsonLog)."""
 
     def __init__(self, loop: Loop, path: Path):
         self.path = path

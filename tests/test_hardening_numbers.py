@@ -119,7 +119,7 @@ CASES = ["--report a directory", "--trace /dev/full", "--report /dev/full", "--p
 @pytest.mark.parametrize("case", CASES)
 def test_profile_refuses_a_bad_output_before_measuring(case, bundle, tmp_path, capsys, monkeypatch):
     flags, *words = _outputs(tmp_path, bundle)[case]
-    monkeypatch.setattr("cli.prepare.prepare", lambda *a: pytest.fail("measured first"))
+    monkeypatch.setattr("runtime.prepare.prepare", lambda *a: pytest.fail("measured first"))
     rc = main(["profile", "--profile", "cpu-2core", "--bundle", str(bundle), "--ticks", "2",
                *flags])
     _one_line_2(rc, *capsys.readouterr(), *[w for w in words if w])

@@ -26,7 +26,7 @@ import pytest
 
 from edge.control import SAFE_STOP
 from world.replay import ReplaySource, SourceError, write_replay
-from cli.run_cmd import JsonLog
+from runtime.console import JsonLog
 from runtime.testing import FakeStages
 from tests.hardening_helpers import assert_every_tick_controls, drive, hloop
 from tests.test_hardening_sensors import FlakySensor

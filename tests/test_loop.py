@@ -291,7 +291,7 @@ def test_a_log_line_is_byte_identical_to_the_hand_written_one():
                 ReasonEvent(ReasonEventKind.ANSWER, 7, "first tick", text="Slow down.", tokens=4,
                             waypoints=[[0.0, 1.0]] * 5, ticks=3, compute_ms=12.25)],
         rss_mb=123.456789, over_budget=True, skipped_slots=2, speed=7.25)
-    assert json.dumps(rec.to_dict(), default=float) == LOG_LINE     # as cli.run_cmd.JsonLog
+    assert json.dumps(rec.to_dict(), default=float) == LOG_LINE     # as runtime.console.JsonLog
     fresh = TickRecord(tick=0, t_sched=0.0, t_start=0.0)
     row = fresh.to_dict()
     assert row["controls"] is None and row["waypoints"] is None and row["events"] == []
@@ -510,7 +510,7 @@ def test_run_cli_on_another_host_says_its_times_are_this_hosts(cli_bundle, capsy
 def test_status_line_in_place_on_a_tty_periodic_otherwise():
     import io
 
-    from cli.run_cmd import StatusLine
+    from runtime.console import StatusLine
     recs = []
     loop = make_loop(frames(12))
     loop.add_observer(recs.append)

@@ -31,7 +31,7 @@ CAMERAS = (FakeCamera("front", 1200, 900, 100.0, x=2.7, z=2.3),
 
 @pytest.fixture(scope="module")
 def server(tiny_fp32_bundle):
-    from cli.prepare import prepare
+    from runtime.prepare import prepare
     from runtime import serve
     p = prepare("cpu-2core", str(tiny_fp32_bundle), "synthetic:0")
     lines = []
