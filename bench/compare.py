@@ -231,11 +231,13 @@ def ours_worker(bundle_dir: str, frames: int, window: int, threads: int, reps: i
     from runtime.kvcache import KVCache
     from runtime.loop import LoopOptions, build_loop
     from runtime.profiler import Collector
+    from world.source import open_source
     from runtime.prepare import prepare
     from edge.contract import stage_specs
     tmp = Path(tempfile.mkdtemp(prefix="dsdrive-compare-"))
     t0 = time.perf_counter()
-    p = prepare(str(_relaxed_profile(threads, 1.0, tmp)), bundle_dir, "synthetic:0")
+    p = prepare(str(_relaxed_profile(threads, 1.0, tmp)), bundle_dir, "synthetic:0",
+                open_source)
     load_s = time.perf_counter() - t0
     cfg, stages = p.bundle.config, p.stages
     d = cfg.backbone.dim

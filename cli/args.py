@@ -59,3 +59,10 @@ def add_device(p: argparse.ArgumentParser) -> None:
                    help="bundle directory (default: the one `dsdrive-edge quantize` builds)")
     p.add_argument("--source", default="synthetic", metavar="SPEC", help=SOURCE_HELP)
     p.add_argument("--no-reasoning", action="store_true", help="plan only; no reasoning answers")
+
+
+def open_source(spec: str, tick_hz: float):
+    """world.source.open_source, imported only when called: after runtime.prepare has
+    checked the address-space limit, since the world's modules load numba and numpy."""
+    from world.source import open_source as opener
+    return opener(spec, tick_hz)

@@ -59,8 +59,8 @@ def perception_main(args) -> int:
                    stride=args.stride, out=Path(args.out), fit=fit,
                    threads=args.threads or d.threads)
     from safetensors import SafetensorError
-    from cli.train_cmd import ProgressBar
-    bar = ProgressBar(sys.stderr)
+    from runtime.progress import Progress
+    bar = Progress(sys.stderr, every_s=10.0, prog="dsdrive-edge train")
     try:
         report = train_perception(opts, log=bar.log, status=bar.status)
     except TrainError as e:

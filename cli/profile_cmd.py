@@ -82,6 +82,7 @@ def make_parents(paths: dict[str, list[Path]]) -> None:
 
 
 def profile_main(args) -> int:
+    from cli.args import open_source
     from runtime.prepare import SetupError, host_note, prepare
     from runtime.loop import LoopOptions, build_loop
     from runtime.profiler import Collector, count_stages
@@ -105,7 +106,7 @@ def profile_main(args) -> int:
     except OutputError as e:
         return _err(str(e))
     try:
-        p = prepare(args.profile, args.bundle, args.source)
+        p = prepare(args.profile, args.bundle, args.source, open_source)
     except SetupError as e:
         return _err(str(e))
     allowance, base = None, p.profile

@@ -81,53 +81,6 @@ def _out_dir(args, preset: str) -> Path:
     return home() / "bundles" / f"{preset}-{tag}"
 
 
-class Progress:
-    """Step lines with their times; transient status inside a step on a TTY; warnings
-    (kind "warn") as their own lines on err, even with quiet."""
-
-    def __init__(self, out, quiet: bool, err=None):
-        self.out, self.quiet, self.err = out, quiet, err or sys.stderr
-        self.tty = hasattr(out, "isatty") and out.isatty()
-        self.n = 0
-        self._status = False
-        self._line = ""
-
-    def __call__(self, kind: str, msg: str) -> None:
-        if kind == "warn":
-            if not self.quiet and self._line:
-                self._clear()
-                self.out.write("\n")              # the open step line ends here
-                self.out.flush()
-            self.err.write(f"dsdrive-edge quantize: warning: {msg}\n")
-            self.err.flush()
-            if not self.quiet and self._line:
-                self.out.write(self._line)
-                self.out.flush()
-            return
-        if self.quiet:
-            return
-        if kind == "step":
-            self._clear()
-            self.n += 1
-            self.out.write(f"[{self.n:>2}] {msg} ... ")
-            self.out.flush()
-            self._line = f"[{self.n:>2}] {msg} ... "
-        elif kind == "done":
-            self._clear(redraw=True)
-            self.out.write(f"{msg}\n")
-            self.out.flush()
-            self._line = ""
-        elif kind == "status" and self.tty:
-            self.out.write(f"\r\x1b[K{self._line}{msg}")
-            self.out.flush()
-            self._status = True
-
-    def _clear(self, redraw: bool = False) -> None:
-        if self._status:
-            self.out.write("\r\x1b[K" + (self._line if redraw else ""))
-            self._status = False
-
-
 def summary_table(result) -> str:
     m = result.manifest
     rows = [f"{'stage':<12}{'precision':<11}{'backend':<13}{'MB':>9}{'golden atol':>13}  method"]
@@ -260,12 +213,10 @@ def _up_to_date(opts) -> bool:
 
 def _train_heads(opts, quiet: bool) -> None:
     """Train the preset's default heads (TrainError / TrainingDataError on failure)."""
-    from cli.train_cmd import ProgressBar
+    from runtime.progress import Progress
     from training.default import default_heads
-    bar = ProgressBar(sys.stdout)
-    log = (lambda m: None) if quiet else bar.log
-    status = (lambda m: None) if quiet else bar.status
-    _, result = default_heads(opts.preset, log, status)
+    bar = Progress(sys.stdout, quiet, every_s=10.0, prog="dsdrive-edge quantize")
+    _, result = default_heads(opts.preset, bar.log, bar.status)
     if result is not None and not quiet:
         plan = result.report["heldout"]["planning"]
         bar.log(f"heads: held-out waypoint ADE {plan['ade_m']:.2f} m (constant velocity "
@@ -291,7 +242,9 @@ def quantize_main(args) -> int:
     try:
         if needs_training:
             _train_heads(opts, args.quiet)
-        result = build_bundle(opts, Progress(sys.stdout, args.quiet))
+        from runtime.progress import Progress
+        result = build_bundle(opts, Progress(sys.stdout, args.quiet,
+                                             prog="dsdrive-edge quantize"))
     except (QuantizeError, CheckpointError, TrainError, TrainingDataError) as e:
         print(f"\ndsdrive-edge quantize: {e}", file=err)
         return 2 if isinstance(e, BackendChoiceError) else 1

@@ -73,6 +73,7 @@ def run_main(args) -> int:
 
 
 def _run_main(args, signals: SignalStop) -> int:
+    from cli.args import open_source
     from runtime.prepare import SetupError, host_note, prepare
     from edge.paths import default_bundle_dir
 
@@ -88,7 +89,7 @@ def _run_main(args, signals: SignalStop) -> int:
         if why:
             return _err(why)
     try:
-        p = prepare(args.profile, args.bundle, args.source)
+        p = prepare(args.profile, args.bundle, args.source, open_source)
     except SetupError as e:
         return _err(str(e))
     from runtime.loop import LoopOptions, build_loop

@@ -42,6 +42,7 @@ def _say(msg: str) -> None:
 
 
 def serve_main(args) -> int:
+    from cli.args import open_source
     from runtime.prepare import SetupError, prepare
     from runtime import serve
     if not serve.available():
@@ -52,7 +53,7 @@ def serve_main(args) -> int:
         if why:
             return _err(why)
     try:
-        p = prepare(args.profile, args.bundle, "synthetic:0")
+        p = prepare(args.profile, args.bundle, "synthetic:0", open_source)
     except SetupError as e:
         return _err(str(e))
     sessions = min(args.max_sessions, serve.sessions_in_budget(p))

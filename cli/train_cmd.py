@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -71,36 +70,6 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-class ProgressBar:
-    """Plain-text progress on a stream: redrawn in place on a TTY, else one line every
-    `every_s` seconds (logs stay readable)."""
-
-    def __init__(self, out, every_s: float = 10.0):
-        self.out, self.every_s = out, every_s
-        self.tty = hasattr(out, "isatty") and out.isatty()
-        self._last = 0.0
-        self._open = False
-
-    def status(self, msg: str) -> None:
-        now = time.monotonic()
-        if self.tty:
-            self.out.write(f"\r\x1b[K{msg}")
-            self._open = True
-        elif now - self._last >= self.every_s or msg.startswith("step 1/"):
-            self.out.write(msg + "\n")
-            self._last = now
-        else:
-            return
-        self.out.flush()
-
-    def log(self, msg: str) -> None:
-        if self._open:
-            self.out.write("\r\x1b[K")
-            self._open = False
-        self.out.write(msg + "\n")
-        self.out.flush()
-
-
 def _fail(msg: str, code: int) -> int:
     print(f"dsdrive-edge train: {msg}", file=sys.stderr)
     return code
@@ -161,7 +130,8 @@ def train_main(args) -> int:
                         out=Path(args.out), frames=args.frames, answers=args.answers,
                         threads=args.threads, fit=fit, bridge=bridge)
     from safetensors import SafetensorError
-    bar = ProgressBar(sys.stderr)
+    from runtime.progress import Progress
+    bar = Progress(sys.stderr, every_s=10.0, prog="dsdrive-edge train")
     try:
         result = train(opts, log=bar.log, status=bar.status)
     except TrainError as e:

@@ -23,15 +23,17 @@ class Prepared:
     profile_why: str | None = None      # --profile auto: which profile and why
 
 
-def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prepared:
+def prepare(profile_name: str, bundle_arg: str | None, source_spec: str,
+            open_source) -> Prepared:
     """Load the profile, verify the bundle, open its sessions, run the golden check,
-    open the source: everything `run` and `profile` need before the loop. SetupError."""
+    open the source: everything `run`, `profile` and `serve` need before the loop.
+    SetupError. open_source(spec, tick_hz) -> a frame source, ValueError when it cannot
+    (world.source.open_source: the world is not the car's, so the caller brings it)."""
     from edge.paths import default_bundle_dir
     bundle_dir = Path(bundle_arg) if bundle_arg else default_bundle_dir()
     problem = address_space_problem(bundle_dir)
     if problem:
         raise SetupError(problem)
-    from world.source import SourceError, open_source
     from edge.tokenizer import Tokenizer, TokenizerError
     from runtime.bundle import BundleError, load_bundle
     from runtime.profiles import AUTO, ProfileError, auto_profile, load_profile
@@ -57,7 +59,7 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str) -> Prep
         errors = golden_check(bundle, stages)
         source = open_source(source_spec, profile.loop.tick_hz)
         _check_headroom()
-    except (BundleError, TokenizerError, SourceError, ValueError, OSError) as e:
+    except (BundleError, TokenizerError, ValueError, OSError) as e:
         raise SetupError(_with_memory(str(e), bundle_dir)) from None
     except MemoryError:
         raise SetupError(memory_line(bundle_dir)) from None

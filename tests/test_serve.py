@@ -32,8 +32,9 @@ CAMERAS = (FakeCamera("front", 1200, 900, 100.0, x=2.7, z=2.3),
 @pytest.fixture(scope="module")
 def server(tiny_fp32_bundle):
     from runtime.prepare import prepare
+    from world.source import open_source
     from runtime import serve
-    p = prepare("cpu-2core", str(tiny_fp32_bundle), "synthetic:0")
+    p = prepare("cpu-2core", str(tiny_fp32_bundle), "synthetic:0", open_source)
     lines = []
     driver = serve.make_driver(p.bundle, p.profile, p.stages, p.tokenizer, "Follow the lane.",
                                2, None, lines.append)
