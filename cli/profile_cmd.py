@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from cli.args import MAX_PROFILE_TICKS as MAX_TICKS, count
+from cli.args import MAX_PROFILE_TICKS as MAX_TICKS, OutputError, count
 
 DESCRIPTION = ("Measure time and peak memory per stage on this host with the same loop as "
                "`run`, project them onto the profile's device when this host is not it, and "
@@ -43,10 +43,6 @@ def add_profile_parser(subparsers):
 def _err(msg: str) -> int:
     print(f"dsdrive-edge profile: {msg}", file=sys.stderr)
     return 2
-
-
-class OutputError(ValueError):
-    """An output path that cannot be written (one line naming the option)."""
 
 
 def output_paths(args) -> dict[str, list[Path]]:

@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+from cli.args import UsageError
+
 DESCRIPTION = ("Export the DSDrive model in four stages (encoder, backbone, plan_heads, "
                "reason), quantize each to its precision, measure accuracy against the fp32 "
                "PyTorch reference and write a verified bundle. With no arguments: the "
@@ -79,54 +81,6 @@ def _out_dir(args, preset: str) -> Path:
         return default_bundle_dir()
     tag = args.precision.replace(",", "_").replace("=", "-")
     return home() / "bundles" / f"{preset}-{tag}"
-
-
-def summary_table(result) -> str:
-    m = result.manifest
-    rows = [f"{'stage':<12}{'precision':<11}{'backend':<13}{'MB':>9}{'golden atol':>13}  method"]
-    for name, st in m["stages"].items():
-        passes = st["quantization"].get("passes", [])
-        method = (" + ".join(_method(p) for p in passes) or st["quantization"].get("method")
-                  or "-")
-        rows.append(f"{name:<12}{st['precision']:<11}{st.get('backend', '-'):<13}"
-                    f"{result.sizes[name] / 2**20:>9.1f}"
-                    f"{m['golden']['tolerance'][name]:>13.2e}  {method}")
-    emb = m["files"][m["embeddings"]["file"]]["bytes"]
-    total = sum(f["bytes"] for f in m["files"].values())
-    rows.append(f"{'embeddings':<12}{m['embeddings']['dtype']:<11}{emb / 2**20:>9.1f}"
-                f"{'':>13}  token table (read into memory at run time)")
-    rows.append(f"{'bundle':<23}{total / 2**20:>9.1f}{'':>13}  all files")
-    target = m.get("target", {})
-    mb = target.get("resident_mb", {})
-    timed = [f"{n} onnxruntime {ms['onnxruntime']:.1f} ms {mb[n]['onnxruntime']:.0f} MB / "
-             f"OpenVINO {ms['openvino']:.1f} ms {mb[n]['openvino']:.0f} MB -> "
-             f"{m['stages'][n]['backend']}" for n, ms in target.get("measured_ms", {}).items()]
-    if target:
-        rows.append(f"target {target['name']}"
-                    + (f"; measured here (one call, median; resident memory added): "
-                       f"{'; '.join(timed)}" if timed else "")
-                    + (f"; fixed: {', '.join(f'{k}={v}' for k, v in target['fixed'].items())}"
-                       if target.get("fixed") else "")
-                    + (f"; {target['note']}" if target.get("note") else "")
-                    + "".join(f"; {n} kept onnxruntime: OpenVINO failed ({why})"
-                              for n, why in target.get("fallbacks", {}).items()))
-    return "\n".join(rows)
-
-
-def _method(p: dict) -> str:
-    meth = p.get("method", "?")
-    if "block_size" in p:
-        return (f"int{p['bits']} wo b{p['block_size']} {'sym' if p['symmetric'] else 'asym'} "
-                f"acc{p['accuracy_level']} ({'+'.join(p['ops'])})")
-    if meth.startswith("static"):
-        return f"static int8 ({'+'.join(p['ops'])}, {p['calibration']['frames']} frames)"
-    if meth.startswith("dynamic"):
-        return f"dynamic int8 ({'+'.join(p['ops'])})"
-    return meth
-
-
-class UsageError(ValueError):
-    """An argument refused before any work (one line; exit 2)."""
 
 
 def _options(args):
@@ -250,6 +204,7 @@ def quantize_main(args) -> int:
         return 2 if isinstance(e, BackendChoiceError) else 1
     from quantize.report import format_reports
     print()
+    from quantize.summary import summary_table
     print(summary_table(result))
     print()
     print(format_reports({f"--precision {args.precision}": result.report}))
