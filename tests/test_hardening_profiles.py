@@ -52,8 +52,8 @@ ROWS = {
     "an unknown key":
         (lambda t: t.replace("[loop]\n", "[loop]\ntick_rate = 10\n"), ["unknown key loop.tick_rate"]),
     "a deadline longer than the tick period":
-        (lambda t: _edit(t, "planning_deadline_ms_p99", "2500"),
-         ["planning_deadline_ms_p99 2500 exceeds the tick period 2000 ms"]),
+        (lambda t: _edit(t, "planning_deadline_ms_p99", "250"),
+         ["planning_deadline_ms_p99 250 exceeds the tick period 200 ms"]),
     "a newer schema version":
         (lambda t: t.replace("version = 1", "version = 2"), ["version must be 1, got 2"]),
 }

@@ -33,7 +33,7 @@ def test_orin_figures_and_tick_period():
     assert p.device.peak_ops_per_s("int8") == pytest.approx(85e12)
     assert p.runtime.providers[0] == "TensorrtExecutionProvider"
     assert p.runtime.provider_options["TensorrtExecutionProvider"]["trt_fp16_enable"] is True
-    assert load_profile("cpu-2core").tick_period_ms == pytest.approx(2000.0)
+    assert load_profile("cpu-2core").tick_period_ms == pytest.approx(200.0)
     assert hash(p) == hash(load_profile("orin"))            # usable as a cache key
 
 
