@@ -47,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     mod_name, add_parser, entry = COMMANDS[cmd]
     if cmd in ON_DEVICE:
         # The loop does no BLAS work of its own; OpenBLAS (numpy's, and scipy's that numba
-        # loads) would otherwise start a thread a core to compete with the stages.
+        # loads) would start a thread a core. One: fewer idle threads and less address
+        # space; no speed effect was measurable (docs/results.md, session 8).
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     mod = importlib.import_module(mod_name)
     from cli.args import OneLineParser
