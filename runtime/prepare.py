@@ -88,6 +88,11 @@ def bundle_files_mb(bundle_dir: Path) -> float | None:
         return None
 
 
+def need_mb(files_mb: float) -> float:
+    """Address space (MB) the runtime needs for a bundle of `files_mb` MB of files."""
+    return BASE_NEED_MB + NEED_PER_FILE_MB * files_mb
+
+
 def address_space_problem(bundle_dir: Path) -> str | None:
     """The memory line when this process's address-space limit is under what the bundle
     needs (BASE_NEED_MB + NEED_PER_FILE_MB per MB of its files); None otherwise, or when the
@@ -97,8 +102,7 @@ def address_space_problem(bundle_dir: Path) -> str | None:
     files = bundle_files_mb(bundle_dir)
     if soft == resource.RLIM_INFINITY or files is None:
         return None
-    need = BASE_NEED_MB + NEED_PER_FILE_MB * files
-    if soft / 2**20 >= need:
+    if soft / 2**20 >= need_mb(files):
         return None
     return memory_line(bundle_dir)
 
@@ -140,9 +144,8 @@ def memory_line(bundle_dir: Path) -> str:
     if files is None:
         return (f"not enough memory to open the bundle {bundle_dir} (its files' size is "
                 f"unknown); this process may use {limit} (ulimit -v)")
-    need = BASE_NEED_MB + NEED_PER_FILE_MB * files
     return (f"not enough memory to open the bundle {bundle_dir}: its files are {files:.0f} MB "
-            f"and the runtime needs about {need:.0f} MB of address space for them "
+            f"and the runtime needs about {need_mb(files):.0f} MB of address space for them "
             f"(the libraries, threads and arenas reserve more than the files); this process "
             f"may use {limit} (ulimit -v)")
 

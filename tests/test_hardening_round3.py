@@ -195,8 +195,8 @@ def test_row12_run_under_an_address_space_limit_is_one_line(tiny_fp32_bundle, li
                        text=True, timeout=300)
     assert p.returncode in (0, 2), p.stderr[-2000:]
     assert "Traceback" not in p.stderr, p.stderr[-2000:]
-    from runtime.prepare import BASE_NEED_MB, NEED_PER_FILE_MB, bundle_files_mb
-    if limit_mb < BASE_NEED_MB + NEED_PER_FILE_MB * bundle_files_mb(tiny_fp32_bundle):
+    from runtime.prepare import bundle_files_mb, need_mb
+    if limit_mb < need_mb(bundle_files_mb(tiny_fp32_bundle)):
         assert p.returncode == 2, p.stderr
     if p.returncode == 2:
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr
