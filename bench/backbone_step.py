@@ -6,6 +6,9 @@ graph's on the same feeds (max |diff|, hidden-row cosine).
 Candidates, built from a quantize work directory's fp32 graphs (fused/):
 - ort-fp32;  ort-int8 (MatMulNBits 8-bit, blocks of 32, accuracy level 4: the default);
 - ort-int4-b32 / ort-int4-b128 (MatMulNBits 4-bit, asymmetric, accuracy level 4);
+- backbone only, from SmolLM2's own Q4_1 blocks (quantize.native): ort-native-l4 / -l0
+  (MatMulNBits with integer zero points + the fp32 residual offsets, accuracy level 4 /
+  0 = fp32 compute) and ov-native (uint8 -> Cast -> Sub -> Mul of the blocks, OpenVINO);
 - ov-fp32, ov-int8 (Cast -> Mul weights, 32-row groups: quantize.target), and ov-int4
   (DequantizeLinear of int4 blocks of 32 along K, opset 21), each as OpenVINO's static
   model for the call's token count.
@@ -81,6 +84,19 @@ def candidates(workdir: Path, name: str, tmp: Path) -> dict[str, tuple[str, Path
         save_model(apply_weight_only(onnx.load(str(fp32)), WeightOnly(bits=4, block_size=block,
                                                                      symmetric=False)), p)
         out[f"ort-int4-b{block}"] = ("ort", p)
+    if name == "backbone":          # the checkpoint's own Q4_1 blocks (quantize.native)
+        from edge.weights.gguf_llama import find_smollm2_gguf
+        from quantize.native import (apply_native_q4, apply_native_q4_decompress,
+                                     read_checkpoint_blocks)
+        blocks = read_checkpoint_blocks(find_smollm2_gguf(), 9, 3)
+        for level in (0, 4):
+            m, done, _ = apply_native_q4(onnx.load(str(fp32)), blocks, level)
+            if done:
+                save_model(m, tmp / f"{name}-native-l{level}.onnx")
+                out[f"ort-native-l{level}"] = ("ort", tmp / f"{name}-native-l{level}.onnx")
+        m, done, _, _ = apply_native_q4_decompress(onnx.load(str(fp32)), blocks)
+        save_model(m, tmp / f"{name}-ov-native.onnx")
+        out["ov-native"] = ("ov", tmp / f"{name}-ov-native.onnx")
     m = onnx.load(str(fp32))
     weight_only_int8(m)
     save_model(m, tmp / f"{name}-ov-int8.onnx")

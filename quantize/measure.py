@@ -5,12 +5,13 @@
 Exports the fp32 stages once, runs the PyTorch reference once over the evaluation frames,
 then for each variant quantizes what it needs, times every stage in onnxruntime and
 builds the accuracy report. Variants: the named mixes fp32, int8, int4 of
-quantize.precision, and int4-aligned: the int4 mix without its K permutation, so its
-blocks of 32 coincide with the blocks of SmolLM2's Q4_1 GGUF (the backbone's weights come
-dequantized from them). "Aligned" can mislead both ways: float zero points (HQQ) re-find
-the source grid almost exactly, while onnxruntime's integer zero points cannot sit on
-Q4_1's per-block offsets and turn them into one bias per block. The int4 mix (permuted K)
-is the number to expect from weights that were never 4-bit.
+quantize.precision (int4's backbone stores SmolLM2's own Q4_1 blocks, exact: see
+quantize.native); int4-rtn: the int4 mix with its backbone re-quantized round to nearest
+(K permuted), the number to expect from weights that were never 4-bit; and int4-aligned:
+int4-rtn without its K permutation, so its blocks of 32 coincide with the checkpoint's.
+"Aligned" can mislead both ways: float zero points (HQQ) re-find the source grid almost
+exactly, while onnxruntime's integer zero points cannot sit on Q4_1's per-block offsets
+and turn them into one bias per block.
 
 A variant may also be a precision spec with '+' for ',' ("int8+encoder=fp32": the int8 mix
 with an fp32 encoder), which tells which stage an accuracy figure comes from. An item
@@ -34,10 +35,11 @@ import numpy as np
 
 from edge.config import get_preset
 from edge.contract import STAGES, Precision
-from quantize.pipeline import (Data, QuantizeOptions, Reference, build, evaluate, export,
-                               fold_fuse, read_data, reference_results, stage_bytes,
-                               token_tables)
-from quantize.precision import (MIXES, RECIPES, PrecisionError, QuantContext, Recipe,
+from quantize.pipeline import (Data, QuantizeOptions, Reference, blocks_reader, build,
+                               evaluate, export, fold_fuse, read_data, reference_results,
+                               stage_bytes, token_tables)
+from quantize.precision import (MIXES, RECIPES, CheckpointBlocks, PrecisionError,
+                                QuantContext, Recipe,
                                 parse_precision, quantize_stage, recipe_for)
 
 Variant = dict[str, tuple[Precision, Recipe | None]]     # stage -> (precision, recipe or None
@@ -46,12 +48,16 @@ Variant = dict[str, tuple[Precision, Recipe | None]]     # stage -> (precision, 
 
 def variants() -> dict[str, Variant]:
     mix = lambda name: {s: (p, None) for s, p in MIXES[name].items()}
-    aligned = lambda stage: RECIPES[(stage, Precision.INT4)].with_options(permute_k=False)
+    # the int4 recipes without the checkpoint's own blocks: RTN (K permuted)
+    rtn = lambda stage: Recipe(tuple(p for p in RECIPES[(stage, Precision.INT4)].passes
+                                     if not isinstance(p, CheckpointBlocks)))
+    aligned = lambda stage: rtn(stage).with_options(permute_k=False)
     fp32_compute = lambda stage: RECIPES[(stage, Precision.INT8)].with_options(accuracy_level=1)
     return {
         "fp32": mix("fp32"),
         "int8": mix("int8"),
         "int4": mix("int4"),
+        "int4-rtn": {**mix("int4"), "backbone": (Precision.INT4, rtn("backbone"))},
         "int4-aligned": {**mix("int4"), "backbone": (Precision.INT4, aligned("backbone")),
                          "reason": (Precision.INT4, aligned("reason"))},
         # the int8 mix with the backbone's and reason stage's MatMulNBits computing in fp32
@@ -62,7 +68,7 @@ def variants() -> dict[str, Variant]:
     }
 
 
-DEFAULT_VARIANTS = ("fp32", "int8", "int4", "int4-aligned")
+DEFAULT_VARIANTS = ("fp32", "int8", "int4", "int4-rtn")
 
 
 def variant(name: str) -> Variant:
@@ -142,8 +148,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 class Builds:
     """Quantized stage graphs under `work`, each (stage, precision, recipe) built once."""
 
-    def __init__(self, work: Path, fp32: dict[str, Path], data: Data, log):
+    def __init__(self, work: Path, fp32: dict[str, Path], data: Data, log, blocks=None):
         self.work, self.fp32, self.data, self.log = work, fp32, data, log
+        self.blocks = blocks                                   # pipeline.blocks_reader's
         self.built: dict[tuple, tuple[Path, float]] = {}      # key -> (path, seconds)
 
     def path(self, stage: str, prec: Precision, recipe: Recipe | None) -> tuple[Path, float]:
@@ -152,7 +159,8 @@ class Builds:
             dst = self.work / f"{stage}-{prec}-{len(self.built)}" / self.fp32[stage].name
             dst.parent.mkdir(parents=True)
             t = time.perf_counter()
-            ctx = QuantContext(calibration=lambda: iter(self.data.calib), workdir=self.work)
+            ctx = QuantContext(calibration=lambda: iter(self.data.calib), workdir=self.work,
+                               checkpoint_blocks=self.blocks)
             quantize_stage(stage, prec, self.fp32[stage], dst, ctx, recipe=recipe)
             self.built[key] = dst, time.perf_counter() - t
             self.log(f"quantize {stage} {prec}: {self.built[key][1]:.1f} s")
@@ -204,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     ref_results = reference_results(ref, data, QuantizeOptions.reason_tokens)
     log(f"reference: {time.perf_counter() - t:.1f} s")
-    builds = Builds(work, fp32, data, log)
+    builds = Builds(work, fp32, data, log, blocks_reader(ref))
     results = {name: measure_variant(name, var, ref, data, ref_results, builds, args, log)
                for name, var in variant_of.items()}
     print(format_tables(results, ref.cfg.name, args.threads))

@@ -84,6 +84,7 @@ class Reference:
     model: object                             # edge.model.dsdrive.DSDrive
     provenance: dict[str, str]                # part -> weight source (the manifest's weights)
     tokenizer: object                         # edge.tokenizer.Tokenizer
+    backbone_gguf: Path | None = None         # the GGUF the backbone came from (its blocks)
 
 
 @dataclass
@@ -187,8 +188,10 @@ def golden_set(cfg: ModelConfig, paths: dict[str, Path], feeds: dict[str, dict],
 def build(cfg: ModelConfig, weights=None) -> Reference:
     """The fp32 PyTorch model with its weights (edge.model.build) and its tokenizer."""
     from edge.model.build import build_model
+    from edge.model.build import backbone_gguf
     model, provenance = build_model(cfg, weights)
-    return Reference(cfg, model, provenance, load_tokenizer(weights, cfg))
+    return Reference(cfg, model, provenance, load_tokenizer(weights, cfg),
+                     backbone_gguf(cfg, weights))
 
 
 def read_data(ref: Reference, calib_frames: int, eval_episodes: int, eval_frames: int,
@@ -245,11 +248,20 @@ def fold_fuse(name: str, cfg: ModelConfig, src: Fp32Graph, data: Data, dst: Path
                     data.feeds[name], src.torch_out)
 
 
+def blocks_reader(ref: Reference):
+    """() -> (source, {weight name: Q4_1 blocks}) of the reference's backbone GGUF."""
+    from quantize.native import checkpoint_blocks
+    bb = ref.cfg.backbone
+    return lambda: checkpoint_blocks(ref.backbone_gguf, bb.n_heads, bb.n_kv_heads)
+
+
 def quantize(name: str, precision: str, src: Path, dst: Path, data: Data, scratch: Path,
-             status: Status = lambda m: None) -> dict:
-    """src (fp32) -> dst in `precision` through the stage's recipe; returns its settings."""
+             status: Status = lambda m: None, blocks=None) -> dict:
+    """src (fp32) -> dst in `precision` through the stage's recipe; returns its settings.
+    blocks: blocks_reader's function (the checkpoint's own 4-bit blocks), or None."""
     from quantize.precision import QuantContext, quantize_stage
-    ctx = QuantContext(calibration=lambda: iter(data.calib), workdir=scratch, log=status)
+    ctx = QuantContext(calibration=lambda: iter(data.calib), checkpoint_blocks=blocks,
+                       workdir=scratch, log=status)
     return quantize_stage(name, precision, src, dst, ctx)
 
 
@@ -378,13 +390,13 @@ def _run_stages(opts: QuantizeOptions, cfg: ModelConfig, prec: dict[str, Precisi
         with run.step(f"quantize.{name}", f"{name}: {prec[name]}"):
             final[name] = work.graph("quantized", files[name])
             settings[name] = quantize(name, prec[name], fused[name].path, final[name], data,
-                                      work.scratch, status)
+                                      work.scratch, status, blocks_reader(ref))
             settings[name]["exporter"] = opts.exporter
     try:
         backends, target = choose_backends(
             opts, cfg, prec, {n: raw[n].path for n in STAGES}, final, settings, data.feeds,
             {n: raw[n].torch_out for n in STAGES}, lambda n: work.graph("openvino", files[n]),
-            run.step, status, lambda m: run.progress("warn", m))
+            run.step, status, lambda m: run.progress("warn", m), blocks_reader(ref))
     except TargetError as e:
         raise BackendChoiceError(str(e)) from None
     parity = {n: fused[n].parity for n in STAGES}

@@ -17,8 +17,11 @@ ordered passes, each a frozen dataclass with one `apply`; fp32 is the recipe wit
   weight matmuls, GatherBlockQuantized for the table. Not in the int4 mix (see MIXES).
 - backbone / reason / plan_heads int8: 8-bit weight-only MatMulNBits (a few tokens per call:
   the kernels stream weights).
-- backbone / reason int4: 4-bit weight-only MatMulNBits with K permuted; the backbone's
-  down projections and the reason stage's tied vocabulary projection stay 8-bit.
+- backbone int4: first the checkpoint's own Q4_1 blocks, stored as they are (quantize.native;
+  SmolLM2: all 210 matmul weights, exact), then for what has none 4-bit weight-only
+  MatMulNBits with K permuted, the down projections 8-bit.
+- reason int4: 4-bit weight-only MatMulNBits with K permuted; the tied vocabulary
+  projection stays 8-bit.
 A pass leaves weights alone by name with `exclude` (regex over checkpoint names such as
 `llm.layers.3.mlp.down_proj.weight_t`, see quantize.export.name_after_modules); a later
 pass may take them; `fp32_weights` in the settings lists what no pass took.
@@ -44,6 +47,7 @@ FP32, INT8, INT4 = Precision.FP32, Precision.INT8, Precision.INT4
 # fp32 max |diff| <= 1e-4 x max(1, |out|); quantized max |diff| <= tol x max |out|.
 TOLERANCE = {FP32: 1e-4, INT8: 0.02, INT4: 0.15}
 WEIGHT_OPS = ("MatMul", "Gemm", "Conv", "ConvTranspose", "Gather")
+NATIVE_OFFSETS = r".*_q4_offsets"       # quantize.native.OFFSETS_SUFFIX's matrices
 
 # Named mixes for --precision; per-stage overrides go on top ("int8,backbone=int4").
 MIXES: dict[str, dict[str, Precision]] = {
@@ -55,9 +59,13 @@ MIXES: dict[str, dict[str, Precision]] = {
     # 0.9998) to save 72 MB. `encoder=int4` still selects it.
     "int4": {"encoder": INT8, "backbone": INT4, "plan_heads": FP32, "reason": INT4},
 }
-# Default: int8 (smol, python -m quantize.measure): waypoint p99 0.069 m, perplexity -0.1%,
-# bundle 432 MB. int4 saves 42 MB and ~3 ms per backbone call (one thread) but costs
-# waypoint p99 0.29 m and perplexity +12.5%; the encoder's ~0.7 s per frame dominates both.
+# Default: int8. `dsdrive-edge quantize` on a fresh home, x86-cpu target, the 2-core AVX2
+# host (2026-12-21), both backbones on OpenVINO by measurement: int8 waypoint p99 0.075 m,
+# perplexity +0.95%, backbone 116 MB, step 18.9 ms; int4 (the checkpoint's Q4_1 blocks,
+# fp32 compute) 0.0002 m, +0.00%, 129 MB, 20.1 ms, and +30 MB resident. int8 stays: it
+# meets the 0.1 m goal and is the faster. On onnxruntime (the orin target) int4's blocks
+# take 193 MB against int8's 266 MB at the same speed, but the int8 activations of
+# accuracy level 4 leave it at 0.139 m (int8: 0.121 m). docs/results.md has the table.
 DEFAULT_MIX = "int8"
 MIXES["default"] = dict(MIXES[DEFAULT_MIX])
 DEFAULT_SPEC = "default"          # the --precision spec that names it
@@ -204,10 +212,42 @@ class DynamicInt8:
         return apply_dynamic_int8(model, self, workdir), self.settings()
 
 
+@dataclass(frozen=True)
+class CheckpointBlocks:
+    """The source checkpoint's own 4-bit blocks, stored as they are (quantize.native):
+    every MatMul weight that the checkpoint holds as Q4_1 and that the graph holds
+    unchanged (bit for bit) becomes MatMulNBits (zero point 0) plus its block offsets.
+    Exact in fp32; accuracy_level 4 quantizes the activations per block as the other
+    MatMulNBits passes do. Weights without blocks are left to the later passes."""
+    accuracy_level: int = 4
+    exclude: tuple[str, ...] = ()    # weight names (regex fullmatch) this pass leaves alone
+
+    def apply(self, model: onnx.ModelProto, ctx: QuantContext,
+              workdir: Path) -> tuple[onnx.ModelProto, dict]:
+        from quantize.native import apply_native_q4
+        source, blocks = ctx.checkpoint_blocks() if ctx.checkpoint_blocks else (None, {})
+        pats = [re.compile(p) for p in self.exclude]
+        blocks = {k: v for k, v in blocks.items() if not any(p.fullmatch(k) for p in pats)}
+        model, done, differ = apply_native_q4(model, blocks, self.accuracy_level)
+        out = {"method": "the checkpoint's own Q4_1 blocks, exact (MatMulNBits zero point 0 "
+                         "+ per-block offsets)",
+               "source": source or "none (the backbone checkpoint has no Q4_1 blocks)",
+               "bits": 4, "block_size": 32, "symmetric": False,    # float offsets m
+               "accuracy_level": self.accuracy_level, "checkpoint_weights": len(done),
+               "offsets": "each block's residual offset, fp32 [K/32, N] per weight",
+               "bit_exact": True, "ops": ["MatMul"]}
+        if differ:
+            out["not_on_the_checkpoint_grid"] = differ
+        return model, out
+
+
 @dataclass
 class QuantContext:
-    """What recipes may need besides the graph: calibration feeds for the stage."""
+    """What recipes may need besides the graph: calibration feeds for the stage, and the
+    backbone checkpoint's 4-bit blocks (source name, {graph weight name: blocks}), read
+    on first use."""
     calibration: Callable[[], Iterable[dict[str, np.ndarray]]] | None = None
+    checkpoint_blocks: Callable[[], tuple[str | None, dict]] | None = None
     workdir: Path | None = None
     log: Callable[[str], None] = field(default=lambda msg: None)
 
@@ -220,8 +260,9 @@ def _initializer_names(model: onnx.ModelProto) -> set[str]:
 
 def _nodes_with_weights(model: onnx.ModelProto, op_types: Iterable[str],
                         patterns: Iterable[str]) -> list[str]:
-    """Names of nodes of op_types whose constant weight input matches a regex in patterns."""
-    pats = [re.compile(p) for p in patterns]
+    """Names of nodes of op_types whose constant weight input matches a regex in patterns,
+    or is a checkpoint blocks' residual matrix (exact at fp32: no pass takes it)."""
+    pats = [re.compile(p) for p in (*patterns, NATIVE_OFFSETS)]
     inits = _initializer_names(model)
     out = []
     for n in model.graph.node:
@@ -233,9 +274,11 @@ def _nodes_with_weights(model: onnx.ModelProto, op_types: Iterable[str],
 
 def float_weights(model: onnx.ModelProto) -> list[str]:
     """Float initializers still feeding a weight op (MatMul/Gemm/Conv/Gather) directly:
-    the weights this stage keeps at fp32. Biases and norms are not listed."""
+    the weights this stage keeps at fp32. Biases, norms and the checkpoint blocks'
+    residual matrices (CheckpointBlocks records those) are not listed."""
     floats = {t.name: t for t in model.graph.initializer
-              if t.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16)}
+              if t.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16)
+              and not re.fullmatch(NATIVE_OFFSETS, t.name)}
     kept = set()
     for n in model.graph.node:
         if n.op_type not in WEIGHT_OPS:
@@ -444,7 +487,10 @@ RECIPES: dict[tuple[str, Precision], Recipe] = {
     ("backbone", INT8): Recipe((INT8_WO,)),
     # int4: 4-bit, K permuted, blocks of 32; the down projections (a quarter of the weights,
     # the most sensitive) stay 8-bit.
-    ("backbone", INT4): Recipe((replace(INT4_WO, exclude=(DOWN_PROJ,)), INT8_WO)),
+    # The checkpoint's own Q4_1 blocks first (SmolLM2: every matmul weight, exact); what
+    # has none is RTN int4 with K permuted, the down projections 8-bit.
+    ("backbone", INT4): Recipe((CheckpointBlocks(), replace(INT4_WO, exclude=(DOWN_PROJ,)),
+                                INT8_WO)),
     ("plan_heads", INT8): Recipe((INT8_WO,)),
     # int4 heads (no mix uses them: planning stays fp32): blocks of 16, the heads' matrices
     # are small (tiny's random heads: waypoint error 0.16 at blocks of 32, over INT4's 0.15)

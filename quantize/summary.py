@@ -38,6 +38,9 @@ def summary_table(result) -> str:
 
 def _method(p: dict) -> str:
     meth = p.get("method", "?")
+    if "checkpoint_weights" in p:
+        return (f"{p['checkpoint_weights']} checkpoint Q4_1 blocks (exact) acc{p['accuracy_level']}"
+                if p["checkpoint_weights"] else "no checkpoint blocks")
     if "block_size" in p:
         return (f"int{p['bits']} wo b{p['block_size']} {'sym' if p['symmetric'] else 'asym'} "
                 f"acc{p['accuracy_level']} ({'+'.join(p['ops'])})")

@@ -9,7 +9,11 @@ measurement on this host (edge.targets).
     each output channel, as Cast -> Mul -> Reshape -> MatMul, which OpenVINO's CPU plugin
     runs as compressed weights;
     at fp32: the fp32 export;
-  - plan_heads, and int4 stages: onnxruntime only (no OpenVINO graph).
+  - backbone at int4, from a checkpoint with Q4_1 blocks (SmolLM2): the blocks as
+    compressed weights, Cast(q as uint8) -> Sub(zero point -m/d) -> Mul(d), computed in
+    fp32 (quantize.native; onnxruntime's Cast takes no uint4, and the fallback must run);
+    what has no blocks gets the int8 groups above;
+  - plan_heads, and the other int4 stages: onnxruntime only (no OpenVINO graph).
   Both graphs are timed on this host, interleaved, on the stage's usual call (a frame for
   the encoder, the 4-token frame step and the 1-token reasoning step on a half-full
   cache), and the resident memory each adds is measured; OpenVINO's is kept when its
@@ -34,10 +38,11 @@ from edge.targets import ONNXRUNTIME, OPENVINO, TARGETS
 
 MARGIN = 0.10                   # OpenVINO must be >= 10% faster (median) to be chosen,
 # and add at most this much resident memory over onnxruntime's (MB): the loop's memory is
-# a fixed budget. The smol backbone on OpenVINO (a static model for the 4-token step and a
-# dynamic one for the prefill, each with its weights) took ~660 MB against onnxruntime's
-# ~235 MB, for a frame step of 17 ms against 25 ms: a third of a second per tick is
-# not worth 400 MB on a 2 GB device whose tick is 0.6 s.
+# a fixed budget. The smol backbone on OpenVINO with a static model for the 4-token step
+# and a dynamic one for the prefill (each with its weights) took ~660 MB against
+# onnxruntime's ~235 MB: not worth 400 MB on a 2 GB device. With the static model alone
+# (runtime.ov_backend.STATIC_ONLY) int8 takes 412 MB against 266 MB, for 18.9 ms a step
+# against 26.4 ms, and is chosen (2026-12-21, the 2-core AVX2 host).
 MAX_EXTRA_MB = 256
 RUNS = {"encoder": 5, "backbone": 30, "plan_heads": 30, "reason": 30}
 WARMUP = 2
@@ -171,8 +176,11 @@ def standard_ops_only(model: onnx.ModelProto) -> str | None:
     return None
 
 
-def openvino_candidate(name: str, precision: str, fp32_path: Path, dst: Path) -> Candidate | None:
-    """The stage's OpenVINO graph at dst from its fp32 export, or None (no such graph)."""
+def openvino_candidate(name: str, precision: str, fp32_path: Path, dst: Path,
+                       blocks=None) -> Candidate | None:
+    """The stage's OpenVINO graph at dst from its fp32 export, or None (no such graph).
+    blocks: () -> (source, {weight name: Q4_1 blocks}) of the backbone checkpoint (an int4
+    backbone's graph needs them)."""
     from quantize.export import save_model
     from quantize.fold import fold_batchnorm
     from runtime.ov_backend import bf16_supported
@@ -194,6 +202,21 @@ def openvino_candidate(name: str, precision: str, fp32_path: Path, dst: Path) ->
                               f"(Cast -> Mul -> MatMul), OpenVINO CPU plugin",
                     "bits": 8, "group_size": GROUP, "symmetric": True,
                     "weights_quantized": n, "inference_precision": "f32"}
+    elif name == "backbone" and precision == Precision.INT4 and blocks is not None:
+        from quantize.native import apply_native_q4_decompress
+        source, found = blocks()
+        if not found:
+            return None                 # no checkpoint blocks: int4 stays onnxruntime's RTN
+        model, done, differ, worst = apply_native_q4_decompress(onnx.load(str(fp32_path)), found)
+        n = weight_only_int8(model)     # what the checkpoint has no blocks for
+        settings = {"method": "the checkpoint's own Q4_1 blocks as compressed weights "
+                              "(uint8 -> Cast -> Sub -m/d -> Mul d -> MatMul), OpenVINO CPU "
+                              "plugin, fp32 compute",
+                    "source": source, "bits": 4, "block_size": 32, "checkpoint_weights": len(done),
+                    "bit_exact": False, "max_weight_error_rel": worst,
+                    "int8_weights": n, "inference_precision": "f32"}
+        if differ:
+            settings["not_on_the_checkpoint_grid"] = differ
     elif name in DECODERS and precision == Precision.FP32:
         model = onnx.load(str(fp32_path))
         settings = {"method": "fp32 graph, OpenVINO CPU plugin", "inference_precision": "f32"}
@@ -231,10 +254,14 @@ def _runner(spec: StageSpec, cand: Candidate, threads: int) -> Callable[[dict], 
     if cand.backend == ONNXRUNTIME:
         sess = cpu_session(cand.path, threads, fixed_shapes=spec.name in FIXED_SHAPE_STAGES)
         return lambda feeds: sess.run(None, feeds)
-    from runtime.ov_backend import OvRunner
-    run = OvRunner(cand.path, [t.name for t in spec.inputs], [t.name for t in spec.outputs],
-                   threads, {"INFERENCE_PRECISION_HINT": cand.settings["inference_precision"]},
-                   STEP_T.get(spec.name))
+    from runtime.ov_backend import STATIC_ONLY, OvRunner
+    from runtime.stages import _OvBound
+    alone = spec.name in STATIC_ONLY          # as runtime.stages.BundleStages opens it
+    run = _OvBound(OvRunner(cand.path, [t.name for t in spec.inputs],
+                            [t.name for t in spec.outputs], threads,
+                            {"INFERENCE_PRECISION_HINT": cand.settings["inference_precision"]},
+                            STEP_T.get(spec.name), alone),
+                   spec, STEP_T[spec.name] if alone else None)
     return lambda feeds: run.run(feeds, feeds["embeds"].shape[1] if "embeds" in feeds else 0)
 
 
@@ -260,6 +287,10 @@ def _resident_added(spec: StageSpec, cand: Candidate, feeds: dict, max_t: int,
     import onnxruntime  # noqa: F401  (the runtimes' own code is not the stage's)
     if cand.backend == OPENVINO:
         import openvino  # noqa: F401
+    from runtime.ov_backend import STATIC_ONLY
+    from runtime.stages import STEP_T
+    if cand.backend == OPENVINO and spec.name in STATIC_ONLY:
+        max_t = STEP_T[spec.name]         # its largest call (the planner splits a prefill)
     before = resident_mb()
     run = _runner(spec, cand, threads)
     run(_largest_call(spec, feeds, max_t))
@@ -373,13 +404,14 @@ def accurate_enough(err: dict[str, float], torch_out: dict[str, np.ndarray]) -> 
 
 
 def _try_openvino(opts, cfg, name: str, prec: dict, fp32_path: Path, ort: Candidate,
-                  dst: Path, feeds: dict, torch_out: dict, step, status, record) -> Candidate | None:
+                  dst: Path, feeds: dict, torch_out: dict, step, status, record,
+                  blocks=None) -> Candidate | None:
     """Stage `name`'s OpenVINO candidate, built, run once against PyTorch and (unless
     --backend fixes it) timed against onnxruntime's; None where it has none or loses.
     Raises whatever the optional backend raises."""
     from edge.contract import stage_specs
     spec = stage_specs(cfg)[name]
-    ov = openvino_candidate(name, prec[name], fp32_path, dst)
+    ov = openvino_candidate(name, prec[name], fp32_path, dst, blocks)
     if ov is None:
         if name in opts.backends:
             raise TargetError(f"no OpenVINO graph for {name} at {prec[name]}")
@@ -403,7 +435,8 @@ def _try_openvino(opts, cfg, name: str, prec: dict, fp32_path: Path, ort: Candid
 
 def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: dict[str, Path],
                     settings: dict[str, dict], feeds: dict[str, dict], torch_outs: dict[str, dict],
-                    openvino_path, step, status, warn=None) -> tuple[dict[str, str], dict]:
+                    openvino_path, step, status, warn=None, blocks=None
+                    ) -> tuple[dict[str, str], dict]:
     """Each stage's backend for opts.target: an OpenVINO graph (at openvino_path(stage))
     where the target runs OpenVINO and the stage has one, checked against PyTorch's
     outputs (torch_outs) and timed against onnxruntime's on this host (step(name,
@@ -414,7 +447,7 @@ def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: d
     OpenVINO is optional: where it fails to convert, load, run, measure or match PyTorch
     for a stage, that stage keeps onnxruntime, one warn() line names the stage and the
     reason, and the record's `fallbacks` keeps it. Only a stage that --backend fixes on
-    OpenVINO fails the build (TargetError, one line)."""
+    OpenVINO fails the build (TargetError, one line). blocks: openvino_candidate's."""
     from edge.contract import STAGES
     from runtime.ov_backend import INSTALL, available, first_line
     warn = warn or status
@@ -440,7 +473,7 @@ def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: d
         ort = Candidate(ONNXRUNTIME, final[name], settings[name])
         try:
             ov = _try_openvino(opts, cfg, name, prec, fp32_paths[name], ort, openvino_path(name),
-                               feeds[name], torch_outs[name], step, status, record)
+                               feeds[name], torch_outs[name], step, status, record, blocks)
         except Exception as e:        # an optional backend may raise anything: keep onnxruntime
             why = first_line(e)
             if name in opts.backends:

@@ -90,8 +90,11 @@ def test_excluded_weight_stays_fp32():
 
 
 def test_int4_backbone_keeps_down_projections_at_8_bits(quantized):
+    """Without checkpoint blocks (tiny is seeded) the int4 backbone is RTN 4-bit with K
+    permuted, the down projections 8-bit (tests/test_native_q4.py: with blocks)."""
     path, settings = quantized[("backbone", "int4")]
-    first, second = settings["passes"]
+    native, first, second = settings["passes"]
+    assert native["checkpoint_weights"] == 0
     assert (first["bits"], first["symmetric"], first["k_permuted"]["seed"]) == (4, False, 0)
     assert second["bits"] == 8
     graph = onnx.load(str(path), load_external_data=False)
@@ -190,7 +193,7 @@ def test_measure_variants_take_precision_specs_and_weights():
     assert kept["backbone"][0] == "int8" and kept["encoder"] == variant("int8")["encoder"]
     assert [p.exclude for p in kept["backbone"][1].passes] == [(".*down_proj.*",)]
     int4 = variant("int4+backbone~x")["backbone"][1]
-    assert [p.exclude[-1] for p in int4.passes] == ["x", "x"]
+    assert [p.exclude[-1] for p in int4.passes] == ["x", "x", "x"]
     for bad, why in (("int8+wheels~x", "STAGE one of"), ("int8+backbone~(", "bad regex"),
                      ("int8+backbone=fp32+backbone~x", "nothing to keep")):
         with pytest.raises(PrecisionError, match=re.escape(why)):

@@ -4,7 +4,6 @@ from __future__ import annotations
 import importlib.metadata
 import json
 
-import gguf
 import pytest
 import torch
 
@@ -12,9 +11,9 @@ from edge.config import SMOL, BackboneConfig
 from edge.model.llama import LlamaBackbone
 from edge.tokenizer import Tokenizer
 from edge.weights.checkpoint import CheckpointError, load_into
-from edge.weights.gguf_llama import (BLOCK_NAMES, GLOBAL_NAMES, find_smollm2_gguf,
-                                     read_gguf_llama)
+from edge.weights.gguf_llama import find_smollm2_gguf, read_gguf_llama
 from edge.weights.hf_llama import read_hf_llama
+from tests.gguf_files import write_gguf
 
 TINY = BackboneConfig(dim=64, n_layers=2, n_heads=4, n_kv_heads=2, ffn_dim=128,
                       vocab_size=100, rope_theta=10000.0, norm_eps=1e-5)
@@ -86,40 +85,7 @@ def test_find_smollm2_gguf_names_the_install_command(monkeypatch):
         find_smollm2_gguf()
 
 
-# --- tiny GGUF files written here -----------------------------------------------------
-def permute_like_llama_cpp(w: torch.Tensor, n_heads: int):
-    """convert_hf_to_gguf.py's permute (HF rotate_half rows -> adjacent pairs)."""
-    rows, cols = w.shape
-    return w.reshape(n_heads, 2, rows // n_heads // 2, cols).swapaxes(1, 2).reshape(rows, cols)
-
-
-def write_gguf(path, cfg: BackboneConfig, state, arch="llama", skip=()):
-    w = gguf.GGUFWriter(str(path), arch)
-    w.add_block_count(cfg.n_layers)
-    w.add_embedding_length(cfg.dim)
-    w.add_feed_forward_length(cfg.ffn_dim)
-    w.add_head_count(cfg.n_heads)
-    w.add_head_count_kv(cfg.n_kv_heads)
-    w.add_rope_freq_base(cfg.rope_theta)
-    w.add_layer_norm_rms_eps(cfg.norm_eps)
-    w.add_vocab_size(cfg.vocab_size)
-    w.add_rope_dimension_count(cfg.head_dim)
-    names = dict((h, g) for g, h in GLOBAL_NAMES.items())
-    for i in range(cfg.n_layers):
-        names.update({f"layers.{i}.{h}": f"blk.{i}.{g}" for g, h in BLOCK_NAMES.items()})
-    for hf_name, gguf_name in names.items():
-        if gguf_name in skip:
-            continue
-        t = state[hf_name]
-        if hf_name.endswith("q_proj.weight"):
-            t = permute_like_llama_cpp(t, cfg.n_heads)
-        elif hf_name.endswith("k_proj.weight"):
-            t = permute_like_llama_cpp(t, cfg.n_kv_heads)
-        w.add_tensor(gguf_name, t.contiguous().numpy())
-    w.write_header_to_file()
-    w.write_kv_data_to_file()
-    w.write_tensors_to_file()
-    w.close()
+# --- tiny GGUF files written here (tests/gguf_files.py) ----------------------------
 
 
 def test_gguf_round_trip_unpermutes_q_and_k(tmp_path):

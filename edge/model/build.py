@@ -80,10 +80,26 @@ def derive_qformer_words(model: DSDrive) -> None:
     words.weight.requires_grad_(False)
 
 
+def backbone_path(src: str) -> Path:
+    """A backbone weight source ("smollm2", a .gguf file or a Hugging Face folder) as a path."""
+    from edge.weights.gguf_llama import find_smollm2_gguf
+    return find_smollm2_gguf() if src == SMOLLM2 else Path(src)
+
+
+def backbone_gguf(cfg: ModelConfig, weights: WeightSources | None) -> Path | None:
+    """The GGUF file the backbone's weights come from (weights None: the preset's
+    default), or None (seeded, or a Hugging Face folder)."""
+    src = (weights if weights is not None else default_weights(cfg)).backbone
+    if src is None:
+        return None
+    path = backbone_path(src)
+    return path if path.suffix == ".gguf" else None
+
+
 def _load_backbone(model: DSDrive, src: str) -> str:
-    from edge.weights.gguf_llama import find_smollm2_gguf, read_gguf_llama
+    from edge.weights.gguf_llama import read_gguf_llama
     from edge.weights.hf_llama import read_hf_llama
-    path = find_smollm2_gguf() if src == SMOLLM2 else Path(src)
+    path = backbone_path(src)
     bb_cfg, state = read_hf_llama(path) if path.is_dir() else read_gguf_llama(path)
     if bb_cfg != model.cfg.backbone:
         raise CheckpointError(f"{path}: backbone config {bb_cfg} does not match preset "
