@@ -89,7 +89,10 @@ class Planner:
         self.preprocess = preprocess or Preprocessor(cfg.vision, threads=1)
         self.hcfg = history or cfg.history
         self.cache = KVCache(cache_shape(cfg, "backbone"))         # (L, 1, KVH, S, hd)
-        self.max_t = max_call_tokens(cfg, "backbone")              # a prefill chunk, tokens
+        # a prefill chunk, tokens: the stages' own bound where they have one (an OpenVINO
+        # backbone compiled for the 4-token step alone), else the table's
+        limit = getattr(stages, "max_call_tokens", None)
+        self.max_t = limit("backbone") if limit else max_call_tokens(cfg, "backbone")
         self.encoder_inputs = stage_specs(cfg)["encoder"].inputs
         self.history = History(self.hcfg)
         d, h = cfg.backbone.dim, self.hcfg

@@ -10,10 +10,13 @@ A decoder stage is called at one token count far more often than any other (the
 backbone's 4-token frame step, the reasoning head's 1-token step). OpenVINO runs a graph
 compiled for a static shape faster than the dynamic one (the smol backbone's frame step,
 2 threads, the 2-core AVX2 host: 24.0 ms static, 28.0 ms dynamic, onnxruntime's 29.6 ms;
-`python bench/backend_speed.py --workdir WD`), so such a stage gets two compiled models:
-the static one for that count and the dynamic one for the rest. Each keeps its own
-weights (they are not shared between compiled models): the smol backbone's two took
-~660 MB resident against onnxruntime's ~235 MB, which quantize.target weighs.
+`python bench/backend_speed.py --workdir WD`), so such a stage gets a static model for
+that count. Each compiled model keeps its own weights (they are not shared): the smol
+backbone with a static and a dynamic model took ~660 MB resident against onnxruntime's
+~235 MB. So the backbone gets the static model only (STATIC_ONLY): a call with fewer
+tokens is padded to the static count (runtime.stages; causal attention keeps the real
+rows exact) and the planner splits a longer prefill into calls of that count. The
+reasoning head keeps both (its prefill would be one call per token).
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ import numpy as np
 INSTALL = "pip install 'dsdrive-edge[openvino]'"
 # Settings every compiled model gets; a profile's runtime.openvino table goes on top.
 BASE_CONFIG = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1}
+STATIC_ONLY = ("backbone",)      # stages compiled for their step's token count alone
 
 
 class OpenVinoError(RuntimeError):
@@ -64,12 +68,14 @@ class OvRunner:
     """One stage on OpenVINO's CPU plugin: run(feeds, t) -> {output name: array}.
 
     `static_t`: the token count to compile a static model for (None: fixed-shape stages
-    and stages without one). Outputs are views of OpenVINO's output tensors, valid until
+    and stages without one); `static_only`: no dynamic model beside it (every call must
+    have static_t tokens). Outputs are views of OpenVINO's output tensors, valid until
     the next run of this runner.
     """
 
     def __init__(self, path: Path, input_names: list[str], output_names: list[str],
-                 threads: int | None, config: dict | None = None, static_t: int | None = None):
+                 threads: int | None, config: dict | None = None, static_t: int | None = None,
+                 static_only: bool = False):
         import openvino as ov
         self.output_names = list(output_names)
         cfg = dict(BASE_CONFIG, **(config or {}))
@@ -91,12 +97,15 @@ class OvRunner:
                 fixed.reshape({"embeds": [1, static_t, dim]})
                 self._requests[static_t] = core.compile_model(fixed, "CPU", cfg).create_infer_request()
                 del fixed
-            self._requests[None] = core.compile_model(model, "CPU", cfg).create_infer_request()
+            if static_t is None or not static_only:
+                self._requests[None] = core.compile_model(model, "CPU", cfg).create_infer_request()
         except Exception as e:
             raise OpenVinoError(f"{path}: openvino cannot compile it ({first_line(e)})") from None
         del model
 
     def run(self, feeds: dict[str, np.ndarray], t: int = 0) -> dict[str, np.ndarray]:
-        req = self._requests[t if t in self._requests else None]
+        req = self._requests.get(t if t in self._requests else None)
+        if req is None:
+            raise OpenVinoError(f"compiled for {sorted(self._requests)} tokens only, not {t}")
         req.infer(feeds, share_inputs=True, share_outputs=True)
         return {n: req.get_tensor(n).data for n in self.output_names}

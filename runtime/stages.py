@@ -62,14 +62,33 @@ def check_feeds(entry, feeds: dict[str, np.ndarray], t: int) -> None:
 
 
 class _OvBound:
-    """One stage on OpenVINO (runtime.ov_backend), called as _Bound is."""
+    """One stage on OpenVINO (runtime.ov_backend), called as _Bound is.
 
-    def __init__(self, runner, entry):
-        self.runner, self.entry = runner, entry
+    pad_t: the runner has a static model for pad_t tokens only; a call with fewer tokens
+    runs padded with zero rows after its own (causal attention: a row never sees a later
+    one, so the real rows come out as they would alone) and gets its outputs' first t
+    rows. More than pad_t tokens is the caller's to split (BundleStages.max_call_tokens)."""
+
+    def __init__(self, runner, entry, pad_t: int | None = None):
+        self.runner, self.entry, self.pad_t = runner, entry, pad_t
+        if pad_t:
+            emb = next(x for x in entry.inputs if x.name == "embeds")
+            self._padded = np.zeros((1, pad_t, emb.shape[2]), np.float32)
+            # output -> its token axis (the dimension the table names T)
+            self._t_axis = {o.name: o.shape.index("T") for o in entry.outputs if "T" in o.shape}
 
     def run(self, feeds: dict[str, np.ndarray], t: int = 0) -> dict[str, np.ndarray]:
         check_feeds(self.entry, feeds, t)
-        return self.runner.run(feeds, t)
+        if not self.pad_t or t == self.pad_t:
+            return self.runner.run(feeds, t)
+        if t > self.pad_t:
+            raise StageError(f"{self.entry.name}: {t} tokens in one call; this backend takes "
+                             f"at most {self.pad_t}")
+        self._padded[0, :t] = feeds["embeds"][0]
+        self._padded[0, t:] = 0.0
+        out = self.runner.run(dict(feeds, embeds=self._padded), self.pad_t)
+        return {n: (v[(slice(None),) * self._t_axis[n] + (slice(0, t),)]
+                    if n in self._t_axis else v) for n, v in out.items()}
 
 
 class _Bound:
@@ -281,7 +300,8 @@ class BundleStages:
                  "reason": max_reason_t(self.cfg)}
         for name, entry in entries.items():
             if self.backends[name] == OPENVINO:
-                self._bound[name] = _OvBound(self._ov_runner(entry, STEP_T.get(name)), entry)
+                pad = STEP_T[name] if name in ov_backend.STATIC_ONLY else None
+                self._bound[name] = _OvBound(self._ov_runner(entry, STEP_T.get(name)), entry, pad)
                 continue
             sess = self._session(ort, entry, fixed=name in FIXED_SHAPE_STAGES)
             check_session_io(entry, sess)
@@ -302,7 +322,7 @@ class BundleStages:
         try:
             return ov_backend.OvRunner(entry.path, [t.name for t in entry.inputs],
                                        [t.name for t in entry.outputs], self.intra_threads,
-                                       config, static_t)
+                                       config, static_t, entry.name in ov_backend.STATIC_ONLY)
         except ov_backend.OpenVinoError as e:
             raise BundleError(str(e)) from None
 
@@ -328,6 +348,14 @@ class BundleStages:
         out = bound.run(feeds, t)
         return [np.array(out[t.name]) for t in bound.entry.outputs]
 
+    def max_call_tokens(self, stage: str) -> int:
+        """The most tokens one call of a decoder stage may take here: the table's bound,
+        or the static count of an OpenVINO stage compiled for it alone (_OvBound)."""
+        bound = self._bound[stage]
+        if isinstance(bound, _OvBound) and bound.pad_t:
+            return bound.pad_t
+        return MAX_BACKBONE_T if stage == "backbone" else max_reason_t(self.cfg)
+
     # --- the interface ------------------------------------------------------------------
 
     def encode(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
@@ -346,7 +374,7 @@ class BundleStages:
 
     def _decoder(self, stage: str, embeds, past_len: int, cache, first: str):
         t = embeds.shape[0]
-        limit = MAX_BACKBONE_T if stage == "backbone" else max_reason_t(self.cfg)
+        limit = self.max_call_tokens(stage)
         if not 1 <= t <= limit or past_len + t > cache.slots:
             raise StageError(f"{stage}: {t} tokens at past_len {past_len} (T in 1..{limit}, "
                              f"{cache.slots} cache slots)")

@@ -239,6 +239,40 @@ def test_openvino_and_its_onnxruntime_fallback_plan_alike(ov_bundle, frames):
     assert np.all(np.isfinite(a)) and np.max(np.abs(a - c)) <= PLAN_TOLERANCE_M
 
 
+def test_an_openvino_backbone_has_its_4_token_model_alone_and_pads_shorter_calls(ov_bundle):
+    """The backbone on OpenVINO is compiled for the frame step alone (memory: one copy of
+    its weights); a call of 1-3 tokens runs padded and gives the rows a call of its own
+    length gives on onnxruntime; more than 4 is refused, and the planner splits its
+    prefill into calls of 4."""
+    from runtime.kvcache import KVCache
+    from runtime.driver import Planner, cache_shape
+    from runtime.stages import BundleStages, StageError
+    from edge.tokenizer import Tokenizer
+    b = load_bundle(ov_bundle)
+    on_ov = BundleStages(b, load_profile("cpu-2core"), on_device=True)
+    on_ort = BundleStages(b, load_profile("orin"), on_device=False)
+    assert on_ov.max_call_tokens("backbone") == 4 and on_ort.max_call_tokens("backbone") == 64
+    assert list(on_ov._bound["backbone"].runner._requests) == [4]
+    cache = KVCache(cache_shape(b.config, "backbone"))
+    rng = np.random.default_rng(0)
+    cache.key[:] = rng.standard_normal(cache.key.shape).astype(np.float32) * 0.1
+    cache.value[:] = rng.standard_normal(cache.value.shape).astype(np.float32) * 0.1
+    d = b.config.backbone.dim
+    for t in (1, 3, 4):
+        x = rng.standard_normal((t, d)).astype(np.float32)
+        got = [np.array(a) for a in on_ov.backbone(x, 7, cache)]
+        want = on_ort.backbone(x, 7, cache)
+        for g, w in zip(got, want):
+            assert g.shape == w.shape
+            np.testing.assert_allclose(g, w, rtol=0, atol=1e-4 * max(1.0, float(np.abs(w).max())))
+    with pytest.raises(StageError, match=r"T in 1\.\.4"):
+        on_ov.backbone(np.zeros((5, d), np.float32), 0, cache)
+    planner = Planner(on_ov, b.config, Tokenizer.from_file(b.tokenizer_path), b.embeddings)
+    assert planner.max_t == 4
+    planner.append_tokens(list(range(10, 19)))          # 9 tokens: calls of 4, 4 and 1
+    assert planner.cache.length == 9
+
+
 def test_an_openvino_graph_that_disagrees_with_the_manifest_is_refused(ov_bundle, tmp_path):
     import shutil
     from runtime.stages import BundleStages
