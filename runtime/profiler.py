@@ -215,7 +215,9 @@ def markdown(report: dict) -> str:
     t = r["tick_ms_on_host"]
     out.append(f"\nplanning tick on this host (slot to control): p50 {_fmt(t['p50'])}  "
                f"p90 {_fmt(t['p90'])}  p99 {_fmt(t['p99'])}  p99.9 {_fmt(t['p99.9'])}  "
-               f"max {_fmt(t['max'])} ms; deadline misses {r['ticks']['deadline_misses_on_host']}")
+               f"max {_fmt(t['max'])} ms; deadline misses {r['ticks']['deadline_misses_on_host']}; "
+               f"ticks that did not plan (a late or bad frame, a stage fault: held or safe "
+               f"stop) {r['ticks']['faults']} of {r['ticks']['measured']}")
     rs = r["reasoning"]
     out.append(f"reasoning on this host: {rs['answers']} answers, {rs['tokens']} tokens, "
                f"{_fmt(rs['tokens_per_s'])} tokens/s, answer latency p50 "

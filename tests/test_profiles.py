@@ -9,7 +9,7 @@ import pytest
 from runtime.profiles import (HostFingerprint, ProfileError, host_matches, list_profiles,
                               load_profile)
 
-SHIPPED = ["cpu-2core", "cpu-2core-amx", "cpu-2core-avx512", "orin", "orin-nano-8gb",
+SHIPPED = ["cpu-2core", "cpu-2core-10hz", "cpu-2core-amx", "cpu-2core-avx512", "orin", "orin-nano-8gb",
            "orin-nx-16gb"]
 ORIN_TEXT = (Path(__file__).resolve().parents[1] / "profiles" / "orin.toml").read_text()
 
@@ -98,7 +98,7 @@ def test_deadline_equal_to_period_is_allowed(tmp_path):
 
 
 def test_unknown_name_and_missing_file():
-    with pytest.raises(ProfileError, match=r"unknown profile 'xavier'; known: cpu-2core, cpu-2core-amx, "):
+    with pytest.raises(ProfileError, match=r"unknown profile 'xavier'; known: cpu-2core, cpu-2core-10hz, cpu-2core-amx, "):
         load_profile("xavier")
     with pytest.raises(ProfileError, match="no such profile file"):
         load_profile("/nonexistent/dir/p.toml")
@@ -122,6 +122,8 @@ def test_profile_auto_picks_the_matching_device_and_says_why():
     from runtime.profiles import HostFingerprint, ProfileError, auto_profile
     p, why = auto_profile(HostFingerprint("x86_64", 2, False, 23.5, "avx2"))
     assert p.name == "cpu-2core" and "matches" in why and "SIMD class" in why
+    assert p.loop.tick_hz == 5.0       # the gated rate; cpu-2core-10hz (same device) is named
+    assert load_profile("cpu-2core-10hz").loop.planning_deadline_ms_p99 == 100.0
     for isa, name in (("avx512", "cpu-2core-avx512"), ("amx", "cpu-2core-amx")):
         assert auto_profile(HostFingerprint("x86_64", 2, False, 23.5, isa))[0].name == name
     p, why = auto_profile(HostFingerprint("aarch64", 12, True, 61.4, "neon"))   # AGX Orin 64GB
