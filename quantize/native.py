@@ -25,9 +25,12 @@ import functools
 from dataclasses import dataclass
 from pathlib import Path
 
+import gguf
 import numpy as np
 import onnx
 from onnx import helper, numpy_helper
+
+from edge.weights.gguf_llama import BLOCK_NAMES, unpermute_qk
 
 # The residual matrices' names end so; later passes leave them alone (quantize.precision):
 # re-quantizing them would undo the exactness.
@@ -69,17 +72,13 @@ def parse_q4_1(raw: np.ndarray, n: int, k: int) -> Q41:
 
 def qk_row_order(rows: int, n_heads: int) -> np.ndarray:
     """The row order edge.weights.gguf_llama.unpermute_qk applies (llama.cpp -> HF)."""
-    idx = np.arange(rows).reshape(rows, 1)
-    from edge.weights.gguf_llama import unpermute_qk
-    return unpermute_qk(idx, n_heads)[:, 0]
+    return unpermute_qk(np.arange(rows).reshape(rows, 1), n_heads)[:, 0]
 
 
 def read_checkpoint_blocks(path: Path, n_heads: int, n_kv_heads: int,
                            prefix: str = "llm.") -> dict[str, Q41]:
     """{graph weight name (`llm.layers.{i}.<hf>.weight_t`): Q41 in HF row order} for every
     Q4_1 weight of a llama GGUF; other block types are not read (left to later passes)."""
-    import gguf
-    from edge.weights.gguf_llama import BLOCK_NAMES
     reader = gguf.GGUFReader(path)
     out = {}
     for t in reader.tensors:
