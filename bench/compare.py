@@ -3,9 +3,9 @@
 One invocation, the same frames (SyntheticSource(seed=0, tick_hz=10)) for every variant:
 
 1. reference: edge.model.dsdrive.ReferenceAgent (PyTorch fp32, the whole sequence
-   recomputed every step) on --threads threads, timed per step around --frames frames of
-   history. P(end) resets are off (HistoryConfig end_threshold 1.1): the heads are
-   untrained, so a random P(end) would otherwise cut the history short.
+   recomputed every step) on --threads threads, and the same under bf16 autocast (the
+   peer), each timed per step around --frames frames of history. P(end) resets are off
+   (HistoryConfig end_threshold 1.1), so every variant keeps the same history length.
 2. ours at fp32 / int8 / int4 / default through the real runtime.loop.Loop (built by
    runtime.loop.build_loop: BundleStages, frame feed thread, reasoning on, a Collector
    observer) at a relaxed tick rate (period 1.5 x the measured planning cost + 0.3 s;
@@ -160,9 +160,13 @@ def probe_gemm(threads: int, size: int = 1024, reps: int = 9) -> dict:
 
 # ----------------------------------------------------------------------------- workers
 
-def reference_worker(preset: str, frames: int, window: int, threads: int) -> dict:
+def reference_worker(preset: str, frames: int, window: int, threads: int,
+                     bf16: bool = False) -> dict:
     """(1): ReferenceAgent steps 1..frames+window//2; median/p99 of the `window` steps
-    centred on `frames`. Runs in its own process (peak RSS is this process's)."""
+    centred on `frames`. Runs in its own process (peak RSS is this process's). bf16: each
+    step under torch.autocast("cpu", bfloat16), the low-effort peer (slow where the CPU
+    has no bf16 arithmetic, as AVX2 hosts do: that is the peer such a host gets)."""
+    import contextlib
     import dataclasses
 
     import torch
@@ -178,14 +182,16 @@ def reference_worker(preset: str, frames: int, window: int, threads: int) -> dic
     model, prov = build_model(cfg)
     build_s = time.perf_counter() - t0
     tok = load_tokenizer(None, cfg)
-    history = dataclasses.replace(cfg.history, end_threshold=1.1)   # untrained P(end): no resets
+    history = dataclasses.replace(cfg.history, end_threshold=1.1)   # no resets: same history
     agent = ReferenceAgent(model, tok, history=history)
     src = iter(SyntheticSource(**SOURCE))
     lo, hi = frames - window // 2, frames + (window - 1) // 2
     times, seq = {}, {}
     for i in range(1, hi + 1):
+        frame = next(src)
         t = time.perf_counter()
-        r = agent.step(next(src))
+        with (torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()):
+            r = agent.step(frame)
         times[i] = (time.perf_counter() - t) * 1e3
         seq[i] = r.sequence_length
         if i % 10 == 0 or i >= lo:
@@ -195,7 +201,7 @@ def reference_worker(preset: str, frames: int, window: int, threads: int) -> dic
     return {"threads": threads, "steps_timed": [lo, hi], "step_ms_median": statistics.median(w),
             "step_ms_p99": pct(w, 99), "step_ms": w, "sequence_tokens_at_frames": seq.get(frames),
             "first_step_ms": times[1], "peak_rss_mb": peak_rss_mb(), "model_build_s": build_s,
-            "weights": prov}
+            "weights": prov, "autocast": "bf16" if bf16 else None}
 
 
 def _relaxed_profile(threads: int, tick_hz: float, tmp: Path) -> Path:
@@ -364,6 +370,7 @@ def peak_rss(o: dict) -> float:
 def derive(res: dict) -> None:
     """Ratios and roofline figures from what was measured (in place)."""
     ref = res["steps"].get("reference", {})
+    ref16 = res["steps"].get("reference_bf16", {})
     bw = res["steps"].get("probe_bandwidth", {})
     gemm = res["steps"].get("probe_gemm", {})
     bw_gbs = max(bw.get("read_gbs", 0), bw.get("copy_gbs", 0)) or None
@@ -376,6 +383,8 @@ def derive(res: dict) -> None:
         if "step_ms_median" in ref:
             d["speedup_p50"] = ref["step_ms_median"] / p50
             d["speedup_p99_vs_ref_median"] = ref["step_ms_median"] / p99
+        if "step_ms_median" in ref16:
+            d["speedup_p50_vs_bf16"] = ref16["step_ms_median"] / p50
         bb, rs, enc = (c["stages"][n] for n in ("backbone", "reason", "encoder"))
         d["backbone_tokens_per_s"] = 4 / (o["backbone_frame_step_ms"] / 1e3)
         d["backbone_gbs"] = bb["weight_bytes_read"] / (o["backbone_frame_step_ms"] / 1e3) / 1e9
@@ -465,27 +474,34 @@ def markdown(res: dict) -> str:
          f"{res['loadavg_start']} / {res.get('loadavg_end')}.  ",
          f"Command: `{res['command']}` ({res['started']}, {res.get('wall_s', 0):.0f} s).  ",
          f"History {res['frames']} frames, SyntheticSource(seed=0); P(end) resets off "
-         f"(end_threshold 1.1: the heads are untrained). Weights: {res.get('weights_note')}.",
+         f"(end_threshold 1.1: every variant keeps the same history). Weights: {res.get('weights_note')}.",
          ""]
     if "error" in ref:
         L.append(f"Reference: **failed**: {ref['error']}\n")
-    L += ["| variant | planning p50 ms | p99 ms | speed-up (p50) | peak RSS MB | bundle MB | "
-          "encode ms | backbone ms | plan ms | ticks (late) |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    ref16 = res["steps"].get("reference_bf16", {})
+    L += ["| variant | planning p50 ms | p99 ms | speed-up (p50) | vs bf16 peer (p50) | peak RSS MB | "
+          "bundle MB | encode ms | backbone ms | plan ms | ticks (late) |",
+          "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     if "step_ms_median" in ref:
         L.append(f"| naive: PyTorch fp32 reference, {ref['threads']} threads | "
-                 f"{f(ref['step_ms_median'])} | {f(ref['step_ms_p99'])} | 1.0x | "
+                 f"{f(ref['step_ms_median'])} | {f(ref['step_ms_p99'])} | 1.0x | - | "
                  f"{f(ref['peak_rss_mb'], 0)} | - | - | - | - | {len(ref['step_ms'])} steps |")
+    if "step_ms_median" in ref16:
+        L.append(f"| peer: the same under bf16 autocast, {ref16['threads']} threads | "
+                 f"{f(ref16['step_ms_median'])} | {f(ref16['step_ms_p99'])} | "
+                 f"{f(ref.get('step_ms_median', 0) / ref16['step_ms_median'] if ref else None)}x | "
+                 f"1.0x | {f(ref16['peak_rss_mb'], 0)} | - | - | - | - | {len(ref16['step_ms'])} steps |")
     for mix, v in res["variants"].items():
         o, c, d = v.get("ours", {}), v.get("costs", {}), v.get("derived", {})
         label = v.get("label", mix)
         if "latency_ms" not in o:
             err = o.get("error") or v.get("build", {}).get("error") or c.get("error") or "not run"
-            L.append(f"| {label} | failed: {err[:120]} | | | | | | | |")
+            L.append(f"| {label} | failed: {err[:120]} | | | | | | | | |")
             continue
         sp = o["spans"]
         L.append(f"| {label} | {f(o['latency_ms']['p50'])} | {f(o['latency_ms']['p99'])} | "
-                 f"{f(d.get('speedup_p50'))}x | {f(peak_rss(o), 0)} | "
-                 f"{f(c.get('bundle_bytes', 0) / 2**20, 0)} | "
+                 f"{f(d.get('speedup_p50'))}x | {f(d.get('speedup_p50_vs_bf16'))}x | "
+                 f"{f(peak_rss(o), 0)} | {f(c.get('bundle_bytes', 0) / 2**20, 0)} | "
                  f"{f(sp.get('encode', {}).get('median_ms'))} | "
                  f"{f(sp.get('backbone', {}).get('median_ms'))} | "
                  f"{f(sp.get('plan', {}).get('median_ms'))} | "
@@ -573,14 +589,17 @@ def main(argv=None) -> int:
     ap.add_argument("--bundle-preset", default=None,
                     help="build and run bundles of this preset instead (e.g. llama-1b-2L: the "
                          "preset at 2 backbone layers; results are scaled to the full depth)")
-    ap.add_argument("--skip", nargs="*", default=[], help="steps to skip: reference probes build")
+    ap.add_argument("--skip", nargs="*", default=[],
+                    help="steps to skip: reference reference_bf16 probes build")
     ap.add_argument("--reuse", action="store_true",
                     help="keep the steps an earlier compare-<preset>.json finished")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--bf16", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--bundle", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker == "reference":
-        print(json.dumps(reference_worker(args.preset, args.frames, args.ref_window, args.threads)))
+        print(json.dumps(reference_worker(args.preset, args.frames, args.ref_window, args.threads,
+                                          args.bf16)))
         return 0
     if args.worker == "ours":
         print(json.dumps(ours_worker(args.bundle, args.frames, args.window, args.threads, args.reps)))
@@ -597,8 +616,8 @@ def main(argv=None) -> int:
            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": host_info(),
            "loadavg_start": loadavg(), "steps": {}, "variants": {},
            "bundle_preset": args.bundle_preset or args.preset,
-           "weights_note": ("SmolLM2-135M backbone from its GGUF; vision, Q-Former, heads and "
-                            "reasoning head untrained (seed 0)") if args.preset == "smol" else
+           "weights_note": ("SmolLM2-135M backbone from its GGUF; perception and heads as "
+                            "shipped (edge/model/weights)") if args.preset == "smol" else
                            "all random (seed 0): speed and memory only"}
     print(f"host: {res['host']['model_name']}, {res['host']['cpus']} cores; load average "
           f"{res['loadavg_start']}", flush=True)
@@ -653,10 +672,13 @@ def main(argv=None) -> int:
     if "probes" not in args.skip:
         step(res["steps"], "probe_bandwidth", lambda: probe_bandwidth(args.threads))
         step(res["steps"], "probe_gemm", lambda: probe_gemm(args.threads))
+    ref_args = ["--preset", args.preset, "--frames", str(args.frames), "--ref-window",
+                str(args.ref_window), "--threads", str(args.threads)]
     if "reference" not in args.skip:
-        step(res["steps"], "reference", lambda: run_worker(
-            "reference", ["--preset", args.preset, "--frames", str(args.frames), "--ref-window",
-                          str(args.ref_window), "--threads", str(args.threads)], 3600))
+        step(res["steps"], "reference", lambda: run_worker("reference", ref_args, 3600))
+    if "reference_bf16" not in args.skip:
+        step(res["steps"], "reference_bf16",
+             lambda: run_worker("reference", [*ref_args, "--bf16"], 3600))
     measured = {}
     for mix, v in res["variants"].items():
         if "error" in v["build"]:

@@ -130,8 +130,10 @@ class ReferenceAgent:
         hidden = self.model.llm_model(embeds)[0]                  # [S, D]
         head_pos = starts[kept[-1]] + TOKENS_PER_FRAME - 1        # the newest frame's 4th token
         wp, end_logits = self.model.heads(hidden[head_pos][None])
-        p_end = p_end_from_logits(end_logits.numpy())
-        result = StepResult(waypoints=wp[0].numpy(), p_end=p_end, hidden=hidden[head_pos].numpy(),
+        # .float(): under autocast (bench/compare.py's bf16 peer) the heads give bf16
+        p_end = p_end_from_logits(end_logits.float().numpy())
+        result = StepResult(waypoints=wp[0].float().numpy(), p_end=p_end,
+                            hidden=hidden[head_pos].float().numpy(),
                             frame_index=index, kept=kept, reset_reason=reset,
                             sequence_length=length)
         if reason:
