@@ -158,8 +158,8 @@ def apply_native_q4(model: onnx.ModelProto, blocks: dict[str, Q41],
         if b is None:
             nodes.append(node)
             continue
-        zp, offsets = integer_zero_points(b)        # zp None: an offset not exact in fp32
-        if zp is None or not _equal(inits[w], b):
+        zp, offsets = integer_zero_points(b) if _equal(inits[w], b) else (None, None)
+        if zp is None:                              # not the checkpoint's, or r not exact
             differ.append(w)
             nodes.append(node)
             continue
@@ -187,7 +187,7 @@ def apply_native_q4(model: onnx.ModelProto, blocks: dict[str, Q41],
         done.append(w)
     if done and not any(o.domain == "com.microsoft" for o in model.opset_import):
         model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
-    _finish(model, nodes, drop, shapes, done)
+    _finish(model, nodes, drop, shapes)
     return model, done, differ
 
 
@@ -243,10 +243,11 @@ def _equal(init, b: Q41) -> bool:
     return wt.shape == b.q.shape[::-1] and np.array_equal(wt, b.dequantize().T)
 
 
-def _finish(model: onnx.ModelProto, nodes: list, drop: set, shapes: set, done: list) -> None:
-    """The new node list, the shared constants, and the replaced weights dropped."""
+def _finish(model: onnx.ModelProto, nodes: list, drop: set, shapes: set) -> None:
+    """The new node list, the shared constants (block sums over the K sizes in `shapes`),
+    and the replaced weights dropped."""
     g = model.graph
-    if done:
+    if shapes:
         g.initializer.append(numpy_helper.from_array(np.array([-1], np.int64),
                                                      "native_q4_last_axis"))
         g.initializer.extend(numpy_helper.from_array(np.array([0, 0, k // QK, QK], np.int64),

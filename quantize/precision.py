@@ -216,7 +216,8 @@ class DynamicInt8:
 class CheckpointBlocks:
     """The source checkpoint's own 4-bit blocks, stored as they are (quantize.native):
     every MatMul weight that the checkpoint holds as Q4_1 and that the graph holds
-    unchanged (bit for bit) becomes MatMulNBits (zero point 0) plus its block offsets.
+    unchanged (bit for bit) becomes MatMulNBits (integer zero points) plus its blocks'
+    residual offsets.
     Exact in fp32; accuracy_level 4 quantizes the activations per block as the other
     MatMulNBits passes do. Weights without blocks are left to the later passes."""
     accuracy_level: int = 4
@@ -229,8 +230,8 @@ class CheckpointBlocks:
         pats = [re.compile(p) for p in self.exclude]
         blocks = {k: v for k, v in blocks.items() if not any(p.fullmatch(k) for p in pats)}
         model, done, differ = apply_native_q4(model, blocks, self.accuracy_level)
-        out = {"method": "the checkpoint's own Q4_1 blocks, exact (MatMulNBits zero point 0 "
-                         "+ per-block offsets)",
+        out = {"method": "the checkpoint's own Q4_1 blocks, exact (MatMulNBits, integer zero "
+                         "points + per-block residual offsets)",
                "source": source or "none (the backbone checkpoint has no Q4_1 blocks)",
                "bits": 4, "block_size": 32, "symmetric": False,    # float offsets m
                "accuracy_level": self.accuracy_level, "checkpoint_weights": len(done),

@@ -250,18 +250,12 @@ def timing_feeds(spec: StageSpec, example: dict[str, np.ndarray]) -> dict[str, n
 
 
 def _runner(spec: StageSpec, cand: Candidate, threads: int) -> Callable[[dict], object]:
-    from runtime.stages import FIXED_SHAPE_STAGES, STEP_T, cpu_session
+    from runtime.stages import FIXED_SHAPE_STAGES, cpu_session, open_ov_stage
     if cand.backend == ONNXRUNTIME:
         sess = cpu_session(cand.path, threads, fixed_shapes=spec.name in FIXED_SHAPE_STAGES)
         return lambda feeds: sess.run(None, feeds)
-    from runtime.ov_backend import STATIC_ONLY, OvRunner
-    from runtime.stages import _OvBound
-    alone = spec.name in STATIC_ONLY          # as runtime.stages.BundleStages opens it
-    run = _OvBound(OvRunner(cand.path, [t.name for t in spec.inputs],
-                            [t.name for t in spec.outputs], threads,
-                            {"INFERENCE_PRECISION_HINT": cand.settings["inference_precision"]},
-                            STEP_T.get(spec.name), alone),
-                   spec, STEP_T[spec.name] if alone else None)
+    run = open_ov_stage(cand.path, spec, threads,     # as runtime.stages.BundleStages does
+                        {"INFERENCE_PRECISION_HINT": cand.settings["inference_precision"]})
     return lambda feeds: run.run(feeds, feeds["embeds"].shape[1] if "embeds" in feeds else 0)
 
 

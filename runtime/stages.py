@@ -91,6 +91,17 @@ class _OvBound:
                     if n in self._t_axis else v) for n, v in out.items()}
 
 
+def open_ov_stage(path: Path, entry, threads: int | None, config: dict) -> _OvBound:
+    """A stage on OpenVINO as the runtime runs it (entry: a StageEntry or StageSpec): a
+    static model for its step's token count (STEP_T), alone and padded for the
+    STATIC_ONLY stages, beside the dynamic one for the rest. Raises OpenVinoError."""
+    alone = entry.name in ov_backend.STATIC_ONLY
+    runner = ov_backend.OvRunner(path, [t.name for t in entry.inputs],
+                                 [t.name for t in entry.outputs], threads, config,
+                                 STEP_T.get(entry.name), alone)
+    return _OvBound(runner, entry, STEP_T[entry.name] if alone else None)
+
+
 class _Bound:
     """One session with its IOBinding and output buffers sized for the largest T.
 
@@ -300,8 +311,7 @@ class BundleStages:
                  "reason": max_reason_t(self.cfg)}
         for name, entry in entries.items():
             if self.backends[name] == OPENVINO:
-                pad = STEP_T[name] if name in ov_backend.STATIC_ONLY else None
-                self._bound[name] = _OvBound(self._ov_runner(entry, STEP_T.get(name)), entry, pad)
+                self._bound[name] = self._ov_stage(entry)
                 continue
             sess = self._session(ort, entry, fixed=name in FIXED_SHAPE_STAGES)
             check_session_io(entry, sess)
@@ -313,16 +323,14 @@ class BundleStages:
         self._past_len = np.zeros(1, np.int64)
         self._hidden = np.zeros((1, d), np.float32)
 
-    def _ov_runner(self, entry, static_t: int | None):
+    def _ov_stage(self, entry) -> _OvBound:
         # The precision the stage was built and measured at (never the plugin's default,
         # which is bf16 on AMX hosts), then the profile's settings.
         config = {"INFERENCE_PRECISION_HINT": entry.quantization.get("inference_precision", "f32"),
                   **self.openvino_config}
         self.openvino_precision[entry.name] = str(config["INFERENCE_PRECISION_HINT"])
         try:
-            return ov_backend.OvRunner(entry.path, [t.name for t in entry.inputs],
-                                       [t.name for t in entry.outputs], self.intra_threads,
-                                       config, static_t, entry.name in ov_backend.STATIC_ONLY)
+            return open_ov_stage(entry.path, entry, self.intra_threads, config)
         except ov_backend.OpenVinoError as e:
             raise BundleError(str(e)) from None
 
