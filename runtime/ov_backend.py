@@ -26,7 +26,12 @@ import numpy as np
 
 INSTALL = "pip install 'dsdrive-edge[openvino]'"
 # Settings every compiled model gets; a profile's runtime.openvino table goes on top.
-BASE_CONFIG = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1}
+# Dynamic quantization off: on AVX-512 VNNI / AMX hosts the CPU plugin otherwise quantizes
+# the activations of weight-compressed MatMuls to int8 by default, and the same int8
+# backbone gave 3.4e-3 off onnxruntime there (1e-4 x scale on AVX2 hosts, where it is off):
+# a bundle must compute alike on every host class its golden set is checked on.
+BASE_CONFIG = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,
+               "DYNAMIC_QUANTIZATION_GROUP_SIZE": 0}
 STATIC_ONLY = ("backbone",)      # stages compiled for their step's token count alone
 
 

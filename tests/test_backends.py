@@ -253,6 +253,9 @@ def test_an_openvino_backbone_has_its_4_token_model_alone_and_pads_shorter_calls
     on_ort = BundleStages(b, load_profile("orin"), on_device=False)
     assert on_ov.max_call_tokens("backbone") == 4 and on_ort.max_call_tokens("backbone") == 64
     assert list(on_ov._bound["backbone"].runner._requests) == [4]
+    compiled = on_ov._bound["backbone"].runner._requests[4].get_compiled_model()
+    # no int8 activations on VNNI / AMX hosts either (runtime.ov_backend.BASE_CONFIG)
+    assert int(compiled.get_property("DYNAMIC_QUANTIZATION_GROUP_SIZE")) == 0
     cache = KVCache(cache_shape(b.config, "backbone"))
     rng = np.random.default_rng(0)
     cache.key[:] = rng.standard_normal(cache.key.shape).astype(np.float32) * 0.1
@@ -306,3 +309,4 @@ def test_a_timed_build_records_its_measurements_and_follows_its_rule(tmp_path):
         assert m["stages"][name]["backend"] == pick(ms, t["resident_mb"][name])
     assert m["stages"]["plan_heads"]["backend"] == "onnxruntime"
     load_bundle(out)
+

@@ -7,9 +7,12 @@ survive bf16 rounding).
 - Structural, on every host: in the encoder graph that quantize builds for OpenVINO, no
   floating-point value lies on the path into a scatter's or gather's indices.
 - The pillar stage alone (lidar, lidar_cells -> canvas) on onnxruntime, on OpenVINO at f32
-  and, where the CPU has BF16, at bf16, against PyTorch: f32 within 1e-5 of the output
-  scale, bf16 within 2e-2 (bf16 keeps 8 bits of mantissa: one rounding is <= 2**-9
-  relative, and the PointNet's two layers add a few).
+  and, where the CPU has BF16, at bf16, against PyTorch: the same pillars filled, and f32
+  within 1e-5 of the output scale, bf16 within 0.1. bf16 rounds the points' coordinates
+  (7.1 m to 1/32 m) before the PointNet's layers: measured on an AVX-512 BF16 EPYC,
+  OpenVINO at bf16 came 0.024-0.063 of the scale from fp32 PyTorch, PyTorch's own bf16
+  0.0075-0.013. A broken scatter puts a pillar's features in another cell: an error of the
+  whole scale, and a mask that differs.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ from edge.model.pointpillars import PointPillarNet
 from edge.sensors import lidar_cells, lidar_cells_reference
 
 VISION = TINY.vision
-F32_TOL, BF16_TOL = 1e-5, 2e-2      # x the output's max |value|
+F32_TOL, BF16_TOL = 1e-5, 1e-1      # x the output's max |value|
 
 
 def cpu_has_bf16() -> bool:
