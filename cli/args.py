@@ -7,10 +7,6 @@ import re
 SOURCE_HELP = "synthetic | synthetic:SEED | replay:DIR (default: synthetic)"
 # Upper bounds of every count option, checked at parse time (README, "Limits"): a count
 # past them is a mistake, and some would exhaust memory or libgomp before any work.
-MAX_RUN_TICKS = 10**9              # run --ticks: ~3 years at 10 Hz
-MAX_PROFILE_TICKS = 1_000_000      # profile --ticks / --warmup-ticks: under
-                                   # runtime.stats.PLANNING_WINDOW, every tick's latency stays
-                                   # in the report's percentiles
 MAX_FRAMES = 100_000               # frames per drive (train), evaluation / calibration frames
 MAX_THREADS = 256
 MAX_STEPS = 10_000_000
@@ -20,10 +16,6 @@ MAX_ANSWERS = 10_000
 
 class UsageError(ValueError):
     """An argument refused before any work (one line; exit 2)."""
-
-
-class OutputError(UsageError):
-    """An output path that cannot be written (one line naming the option)."""
 
 
 class OneLineParser(argparse.ArgumentParser):

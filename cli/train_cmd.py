@@ -106,7 +106,7 @@ def train_main(args) -> int:
     from training.bridge import BridgeFitOptions
     from training.features import TrainingDataError, parse_sources
     from training.train import (DEFAULT_HOLDOUT, DEFAULT_SOURCES, TrainError, TrainOptions,
-                                check_output, default_fit, train)
+                                check_output, default_fit, result_lines, train)
     if args.preset not in PRESETS:
         return _fail(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}", 2)
     problem = _resolve_numbers(args, TrainOptions)
@@ -142,14 +142,6 @@ def train_main(args) -> int:
         why = getattr(e, "strerror", None) or str(e).splitlines()[0]    # (a full disk, ulimit -f)
         return _fail(f"cannot write {args.out} or its report: {why}; nothing was left "
                      f"half-written", 1)
-    r = result.report
-    plan, held = r["heldout"]["planning"], r["heldout"]
-    ans = held["answers"] or {}
-    print(f"held-out ({r['samples']['holdout']} frames): waypoint ADE {plan['ade_m']:.2f} m "
-          f"(constant velocity {plan['cv_ade_m']:.2f} m, ratio {plan['ade_over_cv']:.2f}), "
-          f"final-point p99 {plan['fde_p99_m']:.2f} m")
-    print(f"answers: teacher-forced token accuracy {held['teacher_forced_token_accuracy']:.1%}"
-          + (f", parse {ans['parse_rate']:.0%} of {ans['answers']}" if ans else ""))
-    print(f"checkpoint: {result.checkpoint}  report: {result.report_path}  "
-          f"({r['seconds']['total']:.0f} s)")
+    for line in result_lines(result):
+        print(line)
     return 0

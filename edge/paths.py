@@ -28,7 +28,6 @@ def output_problem(option: str, path: str | os.PathLike, inputs=()) -> str | Non
     of a file there; a folder that cannot be created or written (probed, since os.access
     says yes to root). Missing parent folders are allowed (the caller creates them)."""
     import stat
-    import tempfile
     path = Path(path)
     where = f"{option} {path}"
     try:
@@ -65,18 +64,52 @@ def output_problem(option: str, path: str | os.PathLike, inputs=()) -> str | Non
             if (b.st_dev, b.st_ino) == (st.st_dev, st.st_ino):
                 what = "bundle" if (root / "manifest.json").is_file() else "input"
                 return f"{where}: is the {what} file {f} (a link to it); write it elsewhere"
-    base = path.parent
-    while not os.path.lexists(base) and base != base.parent:
-        base = base.parent
-    if not base.is_dir():
-        return f"{where}: {base} is not a directory"
+    why = folder_problem(path.parent)
+    if why:
+        return f"{where}: {why}"
     try:
-        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
         if st is not None:
             with open(path, "ab"):         # writable, content untouched
                 pass
     except OSError as e:
         return f"{where}: cannot write there ({e.strerror or e})"
+    return None
+
+
+def folder_problem(folder: Path) -> str | None:
+    """Why nothing can be created at or under `folder` (its nearest existing ancestor is
+    not a directory, or a real probe fails: os.access says yes to root), or None."""
+    import tempfile
+    base = Path(folder)
+    while not os.path.lexists(base) and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        return f"{base} is not a directory"
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
+    except OSError as e:
+        return f"cannot write in {base} ({e.strerror or e})"
+    return None
+
+
+def outputs_problem(outputs: dict[str, list[Path]], inputs=()) -> str | None:
+    """The first problem with a command's outputs (option -> files), or None once every
+    file passed output_problem and its folder exists (created). Two options naming one
+    file are refused."""
+    every = [Path(p).resolve() for files in outputs.values() for p in files]
+    if len(set(every)) != len(every):
+        return f"{', '.join(outputs)} must name different files"
+    for option, files in outputs.items():
+        for path in files:
+            why = output_problem(option, path, inputs)
+            if why:
+                return why
+    for option, files in outputs.items():
+        for path in files:
+            try:
+                Path(path).parent.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                return f"{option} {path}: cannot create its folder ({e.strerror or e})"
     return None
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import onnx
 
 from edge.config import ModelConfig
+from edge.paths import folder_problem
 from edge.contract import (EMBEDDINGS, FORMAT, GOLDEN, MANIFEST, STAGES, TOKENIZER, VERSION,
                            StageSpec, TensorSpec, io_mismatch, sha256_file, stage_specs)
 
@@ -129,12 +130,6 @@ def _umask() -> int:
     return mask
 
 
-def _nearest_existing(path: Path) -> Path:
-    while not os.path.lexists(path) and path != path.parent:
-        path = path.parent
-    return path
-
-
 def read_marker(folder: Path, name: str, fmt: str) -> dict | None:
     """The JSON object in folder/name when folder is a real directory and the object's
     `format` is fmt (our manifest or work-directory marker), else None."""
@@ -176,14 +171,9 @@ def check_dir(path: Path, flag: str, is_ours, not_ours: str) -> None:
             raise BundleWriteError(f"{flag} {path}: exists and is not a directory")
         if any(path.iterdir()) and not is_ours(path):
             raise BundleWriteError(f"{flag} {path}: {not_ours}")
-    base = _nearest_existing(path.parent if path.parent != path else path)
-    if not base.is_dir():
-        raise BundleWriteError(f"{flag} {path}: {base} is not a directory")
-    try:                                # a real probe: os.access says yes to root
-        os.rmdir(tempfile.mkdtemp(prefix=".dsdrive-probe-", dir=base))
-    except OSError as e:
-        raise BundleWriteError(f"{flag} {path}: cannot write in {base} "
-                               f"({e.strerror or e})") from None
+    why = folder_problem(path.parent if path.parent != path else path)
+    if why:
+        raise BundleWriteError(f"{flag} {path}: {why}")
 
 
 def check_out_dir(out_dir: Path) -> None:

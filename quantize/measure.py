@@ -1,6 +1,6 @@
 """Measurements behind the default precision mix: size, time and accuracy per variant.
 
-    python -m quantize.measure [--preset smol] [--json FILE]
+    python bench/quantize_variants.py [--preset smol] [--json FILE]   (its command line)
 
 Exports the fp32 stages once, runs the PyTorch reference once over the evaluation frames,
 then for each variant quantizes what it needs, times every stage in onnxruntime and
@@ -22,25 +22,21 @@ quantize's PART=SOURCE items (the trained heads: lmdrive=FILE).
 """
 from __future__ import annotations
 
-import argparse
-import json
 import re
 import statistics
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from edge.config import get_preset
 from edge.contract import STAGES, Precision
-from quantize.pipeline import (Data, QuantizeOptions, Reference, blocks_reader, build,
-                               evaluate, export, fold_fuse, read_data, reference_results,
-                               stage_bytes, token_tables)
+from quantize.pipeline import (Data, QuantizeOptions, Reference, evaluate, stage_bytes,
+                               token_tables)
 from quantize.precision import (MIXES, RECIPES, CheckpointBlocks, PrecisionError,
                                 QuantContext, Recipe,
                                 parse_precision, quantize_stage, recipe_for)
+from quantize.stage_set import StageSet
 
 Variant = dict[str, tuple[Precision, Recipe | None]]     # stage -> (precision, recipe or None
                                                           # for the table's)
@@ -126,25 +122,6 @@ def timing_feeds(feeds: dict[str, dict]) -> dict[str, dict]:
             "reason T=1": ("reason", r1)}
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    d = QuantizeOptions
-    ap = argparse.ArgumentParser(prog="python -m quantize.measure",
-                                 description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", default=d.preset)
-    ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
-                    help="names, or precision specs with '+' for ',' (int8+encoder=fp32)")
-    ap.add_argument("--weights", action="append", default=[], metavar="PART=SOURCE",
-                    help="as quantize's; the preset's default weights with none")
-    ap.add_argument("--eval-instructions", type=int, default=d.eval_episodes)
-    ap.add_argument("--eval-frames", type=int, default=d.eval_frames)
-    ap.add_argument("--calib-frames", type=int, default=d.calib_frames)
-    ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--json", metavar="FILE")
-    ap.add_argument("--work", metavar="DIR", default=None)
-    return ap.parse_args(argv)
-
-
 class Builds:
     """Quantized stage graphs under `work`, each (stage, precision, recipe) built once."""
 
@@ -168,61 +145,23 @@ class Builds:
 
 
 def measure_variant(name: str, var: Variant, ref: Reference, data: Data, ref_results,
-                    builds: Builds, args, log) -> dict:
+                    builds: Builds, threads: int, reps: int, log) -> dict:
     """Sizes, quantization and stage times, and the accuracy report of one variant."""
     made = {s: builds.path(s, p, r) for s, (p, r) in var.items()}
     paths = {s: path for s, (path, _) in made.items()}
     precision = {s: p for s, (p, _) in var.items()}
     t = time.perf_counter()
-    rep = evaluate(ref, data, ref_results, paths, precision, QuantizeOptions.reason_tokens,
-                   label=name)
+    rep = evaluate(ref, data, ref_results, StageSet(paths, precision),
+                   QuantizeOptions.reason_tokens, label=name)
     log(f"evaluate {name}: {time.perf_counter() - t:.1f} s")
     table = token_tables(ref.model, precision)[1]
     return {"precision": precision,
             "bytes": {s: stage_bytes(paths[s]) for s in STAGES},
             "embeddings_bytes": int(table.nbytes),
             "quantize_s": {s: seconds for s, (_, seconds) in made.items()},
-            "times": {k: time_stage(s, paths[s], f, args.threads, args.reps)
+            "times": {k: time_stage(s, paths[s], f, threads, reps)
                       for k, (s, f) in timing_feeds(data.feeds).items()},
             "accuracy": rep}
-
-
-def main(argv: list[str] | None = None) -> int:
-    import tempfile
-    from quantize.report import format_reports
-    args = parse_args(argv)
-    log = lambda m: print(m, file=sys.stderr, flush=True)
-    t0 = time.perf_counter()
-    cfg = get_preset(args.preset)
-    try:                                    # PrecisionError or a bad --weights item
-        variant_of = {name: variant(name) for name in args.variants.split(",")}
-        weights = weights_of(cfg, args.weights)
-    except ValueError as e:
-        print(f"measure: {e}", file=sys.stderr)
-        return 2
-    ref = build(cfg, weights)
-    data = read_data(ref, args.calib_frames, args.eval_instructions, args.eval_frames)
-    work = Path(args.work or tempfile.mkdtemp(prefix="dsdrive-measure-"))
-    fp32 = {}
-    for n in STAGES:
-        t = time.perf_counter()
-        raw = export(n, ref, data, work / "export" / f"{n}.onnx", QuantizeOptions.exporter)
-        fp32[n] = fold_fuse(n, ref.cfg, raw, data, work / "fp32" / f"{n}.onnx").path
-        log(f"export {n}: {time.perf_counter() - t:.1f} s")
-    t = time.perf_counter()
-    ref_results = reference_results(ref, data, QuantizeOptions.reason_tokens)
-    log(f"reference: {time.perf_counter() - t:.1f} s")
-    builds = Builds(work, fp32, data, log, blocks_reader(ref))
-    results = {name: measure_variant(name, var, ref, data, ref_results, builds, args, log)
-               for name, var in variant_of.items()}
-    print(format_tables(results, ref.cfg.name, args.threads))
-    print()
-    print(format_reports({k: v["accuracy"] for k, v in results.items()}))
-    log(f"total {time.perf_counter() - t0:.0f} s")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"preset": ref.cfg.name, "weights": ref.provenance,
-                                               "results": results}, indent=2, default=float))
-    return 0
 
 
 def weights_of(cfg, items: list[str]):
@@ -233,28 +172,3 @@ def weights_of(cfg, items: list[str]):
     given = WeightSources.parse(items)
     base = default_weights(cfg)
     return replace(base, **{k: v for k, v in vars(given).items() if v is not None})
-
-
-def format_tables(results: dict, preset: str, threads: int) -> str:
-    names = list(results)
-    w = max(12, *(len(n) + 2 for n in names))
-    out = [f"{preset}: stage size (MB) per variant"]
-    out.append(f"{'stage':<14}" + "".join(f"{n:>{w}}" for n in names))
-    for s in STAGES:
-        out.append(f"{s:<14}" + "".join(
-            f"{results[n]['bytes'][s] / 2**20:>{w - 6}.1f} {results[n]['precision'][s]:>5}"
-            for n in names))
-    out.append(f"{'embeddings':<14}" + "".join(
-        f"{results[n]['embeddings_bytes'] / 2**20:>{w}.1f}" for n in names))
-    out.append("")
-    out.append(f"{preset}: stage time, ms (min / median of wall, {threads} threads, this host)")
-    out.append(f"{'call':<14}" + "".join(f"{n:>{w + 6}}" for n in names))
-    for k in next(iter(results.values()))["times"]:
-        out.append(f"{k:<14}" + "".join(
-            f"{results[n]['times'][k]['min_ms']:>{w - 2}.1f} /{results[n]['times'][k]['median_ms']:>6.1f}"
-            for n in names))
-    return "\n".join(out)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -9,9 +9,9 @@
     write      graphs + report         -> the bundle at --out
     verify     the bundle directory    -> runtime.bundle.Bundle (it loads)
 
-`build_bundle` runs them in that order; quantize.measure reuses build .. fold_fuse and
-evaluate. Library code: raises QuantizeError (one line) and reports progress through a
-callback; cli/quantize_cmd.py prints.
+`build_bundle` runs them in that order; quantize.measure (bench/quantize_variants.py)
+reuses build .. fold_fuse and evaluate. Library code: raises QuantizeError (one line) and
+reports progress through a callback; training.quantize_job calls it for the command.
 """
 from __future__ import annotations
 
@@ -21,14 +21,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import onnx
 
 from edge.config import DEFAULT_PRESET, ModelConfig, get_preset
 from edge.contract import STAGES, Precision, StageSpec, stage_specs
+from edge.model.build import backbone_gguf, build_model
 from edge.targets import ONNXRUNTIME, host_target
+from edge.tokenizer import Tokenizer
+from edge.weights.gguf_llama import find_smollm2_gguf
 from quantize.build_key import build_key
-from quantize.precision import DEFAULT_SPEC, PrecisionError, parse_precision, resolve_precision
+from quantize.bundle_writer import BundleWriteError, StageArtifact, check_out_dir, write_bundle
+from quantize.export import ExportError, check_stage, export_graph, fold_and_fuse, save_model
+from quantize.native import checkpoint_blocks
+from quantize.precision import (DEFAULT_SPEC, PrecisionError, QuantContext, parse_precision,
+                                quantize_stage, resolve_precision)
+from quantize.report import GraphSide, TorchSide, calibration_feeds, compare, eval_data, run_side
+from quantize.stage_set import StageSet
+from quantize.stages import STAGE_MODULES, example_inputs, run_torch
 from quantize.target import TargetError, choose_backends, parse_backends
 from quantize.workdir import Workdir, WorkdirError, check_workdir
+from runtime.bundle import BundleError, load_bundle
+from runtime.stages import FIXED_SHAPE_STAGES, BundleStages, cpu_session
 
 FP32_ATOL = 1e-4          # fp32 graph vs PyTorch, per unit of output scale (max(1, |out|max))
 
@@ -109,8 +122,6 @@ def load_tokenizer(weights, cfg: ModelConfig):
     """The backbone's tokenizer: from a Hugging Face folder's tokenizer.json, else from the
     GGUF (SmolLM2's when no backbone weights are given: its 49152-token vocabulary is
     every preset's but llama-1b's)."""
-    from edge.tokenizer import Tokenizer
-    from edge.weights.gguf_llama import find_smollm2_gguf
     src = getattr(weights, "backbone", None)
     if src and Path(src).is_dir():
         return Tokenizer.from_file(Path(src) / "tokenizer.json")
@@ -133,7 +144,6 @@ def _scale(outs: dict[str, np.ndarray]) -> float:
 
 
 def _ort_run(path: Path, spec: StageSpec, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    from runtime.stages import FIXED_SHAPE_STAGES, cpu_session
     s = cpu_session(path, fixed_shapes=spec.name in FIXED_SHAPE_STAGES)
     return dict(zip([t.name for t in spec.outputs],
                     s.run(None, {t.name: feeds[t.name] for t in spec.inputs})))
@@ -147,10 +157,7 @@ def token_tables(model, precisions: dict[str, str]) -> tuple[np.ndarray, np.ndar
     return table32, (table32 if all_fp32 else table32.astype(np.float16))
 
 
-def golden_set(cfg: ModelConfig, paths: dict[str, Path], feeds: dict[str, dict],
-               torch_outs: dict[str, dict], precisions: dict[str, str],
-               backends: dict[str, str], settings: dict[str, dict]
-               ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+def golden_set(cfg: ModelConfig, s: StageSet) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """golden.npz arrays ({stage}.in/out.{name}) from the bundle's own graphs, each on its
     backend, and the atol per stage the runtime holds itself to.
 
@@ -159,26 +166,26 @@ def golden_set(cfg: ModelConfig, paths: dict[str, Path], feeds: dict[str, dict],
     PyTorch on these inputs (at least the fp32 atol): a host that lands farther from
     golden than quantization moved the graph from fp32 is broken.
     """
-    from runtime.stages import BundleStages
-    stages = BundleStages.from_files(cfg, paths, None, backends, settings)
+    stages = BundleStages.from_files(cfg, s.paths, None, s.backends, s.settings)
     specs = stage_specs(cfg)
     golden, tol = {}, {}
     for name in STAGES:
+        feeds = s.feeds[name]
         outs = dict(zip([t.name for t in specs[name].outputs],
-                        stages.run_outputs(name, {t.name: feeds[name][t.name]
+                        stages.run_outputs(name, {t.name: feeds[t.name]
                                                   for t in specs[name].inputs})))
-        for k, v in feeds[name].items():
+        for k, v in feeds.items():
             golden[f"{name}.in.{k}"] = v
         for k, v in outs.items():
             golden[f"{name}.out.{k}"] = v
         base = FP32_ATOL * _scale(outs)
-        exact = (precisions[name] == Precision.FP32
-                 and settings[name].get("inference_precision", "f32") == "f32")
-        tol[name] = base if exact else max(base, _max_abs(outs, torch_outs[name]))
-        if backends[name] != ONNXRUNTIME:
+        exact = (s.precisions[name] == Precision.FP32
+                 and s.settings[name].get("inference_precision", "f32") == "f32")
+        tol[name] = base if exact else max(base, _max_abs(outs, s.torch_outs[name]))
+        if s.backends[name] != ONNXRUNTIME:
             # The runtime's fallback (onnxruntime on the same graph, where OpenVINO is
             # missing) computes it with other kernels: its distance is admitted too.
-            fallback = _ort_run(paths[name], specs[name], feeds[name])
+            fallback = _ort_run(s.paths[name], specs[name], feeds)
             tol[name] = max(tol[name], _max_abs(fallback, outs))
     return golden, tol
 
@@ -187,8 +194,6 @@ def golden_set(cfg: ModelConfig, paths: dict[str, Path], feeds: dict[str, dict],
 
 def build(cfg: ModelConfig, weights=None) -> Reference:
     """The fp32 PyTorch model with its weights (edge.model.build) and its tokenizer."""
-    from edge.model.build import build_model
-    from edge.model.build import backbone_gguf
     model, provenance = build_model(cfg, weights)
     return Reference(cfg, model, provenance, load_tokenizer(weights, cfg),
                      backbone_gguf(cfg, weights))
@@ -198,8 +203,6 @@ def read_data(ref: Reference, calib_frames: int, eval_episodes: int, eval_frames
               seed: int = 1) -> Data:
     """Calibration frames, evaluation episodes and each stage's example inputs (from the
     first calibration frame)."""
-    from quantize.report import calibration_feeds, eval_data
-    from quantize.stages import example_inputs
     calib = calibration_feeds(ref.cfg, ref.tokenizer, calib_frames)
     data = eval_data(ref.cfg, ref.tokenizer, eval_episodes, eval_frames, seed=seed)
     first = calib[0]
@@ -223,8 +226,6 @@ def _checked(name: str, what: str, path: Path, spec: StageSpec, feeds: dict[str,
 def export(name: str, ref: Reference, data: Data, dst: Path, exporter: str) -> Fp32Graph:
     """Stage `name` exported at fp32 to dst (as exported: I/O declared, nodes named),
     checked (onnx.checker) and held to PyTorch within FP32_ATOL x output scale."""
-    from quantize.export import ExportError, check_stage, export_graph, save_model
-    from quantize.stages import STAGE_MODULES, run_torch
     spec, feeds = stage_specs(ref.cfg)[name], data.feeds[name]
     module = STAGE_MODULES[name](ref.model).eval()
     try:
@@ -238,8 +239,6 @@ def export(name: str, ref: Reference, data: Data, dst: Path, exporter: str) -> F
 def fold_fuse(name: str, cfg: ModelConfig, src: Fp32Graph, data: Data, dst: Path) -> Fp32Graph:
     """src's graph with BatchNorm folded and attention fused (quantize.export.fold_and_fuse)
     at dst, checked and held to PyTorch again: what every precision starts from."""
-    import onnx
-    from quantize.export import check_stage, fold_and_fuse, save_model
     model = onnx.load(str(src.path))
     fold_and_fuse(model)
     save_model(model, dst)
@@ -250,7 +249,6 @@ def fold_fuse(name: str, cfg: ModelConfig, src: Fp32Graph, data: Data, dst: Path
 
 def blocks_reader(ref: Reference):
     """() -> (source, {weight name: Q4_1 blocks}) of the reference's backbone GGUF."""
-    from quantize.native import checkpoint_blocks
     bb = ref.cfg.backbone
     return lambda: checkpoint_blocks(ref.backbone_gguf, bb.n_heads, bb.n_kv_heads)
 
@@ -259,7 +257,6 @@ def quantize(name: str, precision: str, src: Path, dst: Path, data: Data, scratc
              status: Status = lambda m: None, blocks=None) -> dict:
     """src (fp32) -> dst in `precision` through the stage's recipe; returns its settings.
     blocks: blocks_reader's function (the checkpoint's own 4-bit blocks), or None."""
-    from quantize.precision import QuantContext, quantize_stage
     ctx = QuantContext(calibration=lambda: iter(data.calib), checkpoint_blocks=blocks,
                        workdir=scratch, log=status)
     return quantize_stage(name, precision, src, dst, ctx)
@@ -268,19 +265,16 @@ def quantize(name: str, precision: str, src: Path, dst: Path, data: Data, scratc
 def reference_results(ref: Reference, data: Data, reason_tokens: int,
                       status: Status = lambda m: None):
     """The PyTorch side of the accuracy report over the evaluation data (SideResults)."""
-    from quantize.report import TorchSide, run_side
     return run_side(TorchSide(ref.model), data.eval, _n_tokens(ref.cfg, reason_tokens), status)
 
 
-def evaluate(ref: Reference, data: Data, ref_results, paths: dict[str, Path],
-             precisions: dict[str, str], reason_tokens: int, label: str = "bundle",
-             status: Status = lambda m: None, backends: dict[str, str] | None = None,
-             settings: dict[str, dict] | None = None) -> dict:
-    """The accuracy report of the stage graphs at `paths`, each on its backend (default
-    onnxruntime), against reference_results."""
-    from quantize.report import GraphSide, compare, run_side
-    table32, table = token_tables(ref.model, precisions)
-    side = GraphSide(paths, ref.cfg, table, label=label, backends=backends, settings=settings)
+def evaluate(ref: Reference, data: Data, ref_results, s: StageSet, reason_tokens: int,
+             label: str = "bundle", status: Status = lambda m: None) -> dict:
+    """The accuracy report of the stage graphs s.paths, each on its backend, against
+    reference_results."""
+    table32, table = token_tables(ref.model, s.precisions)
+    side = GraphSide(s.paths, ref.cfg, table, label=label, backends=s.backends,
+                     settings=s.settings or None)
     cand = run_side(side, data.eval, _n_tokens(ref.cfg, reason_tokens), status)
     return compare(ref_results, cand, data.eval, ref.cfg, table32, side)
 
@@ -298,21 +292,17 @@ def check_accuracy(report: dict, max_waypoint_error: float | None) -> None:
                             f"higher precision, e.g. --precision int8 or fp32)")
 
 
-def write(out: Path, ref: Reference, data: Data, paths: dict[str, Path],
-          precisions: dict[str, str], settings: dict[str, dict],
-          torch_outs: dict[str, dict], report: dict, build: dict | None = None,
-          target: dict | None = None, backends: dict[str, str] | None = None) -> None:
+def write(out: Path, ref: Reference, s: StageSet, report: dict, build: dict | None = None,
+          target: dict | None = None) -> None:
     """The bundle at out: graphs, token table, tokenizer, golden set, manifest (with
     `build`, what it was built from: quantize.build_key; `target` and each stage's
     backend, quantize.target)."""
-    from quantize.bundle_writer import BundleWriteError, StageArtifact, write_bundle
-    backends = backends or {n: ONNXRUNTIME for n in STAGES}
-    golden, tol = golden_set(ref.cfg, paths, data.feeds, torch_outs, precisions, backends,
-                             settings)
-    arts = {n: StageArtifact(paths[n], precisions[n], settings[n], backends[n]) for n in STAGES}
+    golden, tol = golden_set(ref.cfg, s)
+    arts = {n: StageArtifact(s.paths[n], s.precisions[n], s.settings[n], s.backends[n])
+            for n in STAGES}
     try:
         write_bundle(Path(out), cfg=ref.cfg, stages=arts,
-                     embed_tokens=token_tables(ref.model, precisions)[1],
+                     embed_tokens=token_tables(ref.model, s.precisions)[1],
                      tokenizer=ref.tokenizer, golden=golden, golden_tolerance=tol,
                      weights=ref.provenance, accuracy=report, build=build, target=target)
     except (BundleWriteError, OSError) as e:
@@ -321,7 +311,6 @@ def write(out: Path, ref: Reference, data: Data, paths: dict[str, Path],
 
 def verify(out: Path):
     """The written bundle through the runtime's loader (hashes, I/O tables, versions)."""
-    from runtime.bundle import BundleError, load_bundle
     try:
         return load_bundle(Path(out))
     except BundleError as e:
@@ -333,7 +322,6 @@ def verify(out: Path):
 def check_options(opts: QuantizeOptions) -> tuple[ModelConfig, dict[str, Precision]]:
     """What build_bundle refuses before any work: the preset, the precision, --out and
     --workdir (the CLI runs the same checks first, for exit code 2)."""
-    from quantize.bundle_writer import BundleWriteError, check_out_dir
     if opts.out is None:
         raise QuantizeError("no output directory given")
     try:
@@ -374,48 +362,45 @@ def _run_stages(opts: QuantizeOptions, cfg: ModelConfig, prec: dict[str, Precisi
                 work: Workdir, run: "_Steps") -> BuildResult:
     """build -> read_data -> export -> fold_fuse -> quantize -> choose_backends -> evaluate
     -> write -> verify."""
-    status = lambda m: run.progress("status", m)
     with run.step("model", f"building the {cfg.name} reference model"):
         ref = build(cfg, opts.weights)
     with run.step("data", "reading sensor frames (SyntheticSource) for calibration and "
                           "evaluation"):
         data = read_data(ref, opts.calib_frames, opts.eval_episodes, opts.eval_frames, opts.seed)
-    files, raw, fused, final, settings = ({n: s.file for n, s in stage_specs(cfg).items()},
-                                          {}, {}, {}, {})
+    files = {n: sp.file for n, sp in stage_specs(cfg).items()}
+    raw, fused = {}, {}
     for name in STAGES:
         with run.step(f"export.{name}", f"exporting {name} (fp32, {opts.exporter})"):
             raw[name] = export(name, ref, data, work.graph("fp32", files[name]), opts.exporter)
             fused[name] = fold_fuse(name, cfg, raw[name], data, work.graph("fused", files[name]))
+    s = StageSet(paths={n: work.graph("quantized", files[n]) for n in STAGES}, precisions=prec,
+                 fp32={n: raw[n].path for n in STAGES}, feeds=data.feeds,
+                 torch_outs={n: raw[n].torch_out for n in STAGES})
     for name in STAGES:
         with run.step(f"quantize.{name}", f"{name}: {prec[name]}"):
-            final[name] = work.graph("quantized", files[name])
-            settings[name] = quantize(name, prec[name], fused[name].path, final[name], data,
-                                      work.scratch, status, blocks_reader(ref))
-            settings[name]["exporter"] = opts.exporter
+            s.settings[name] = quantize(name, prec[name], fused[name].path, s.paths[name], data,
+                                        work.scratch, run.status, blocks_reader(ref))
+            s.settings[name]["exporter"] = opts.exporter
     try:
-        backends, target = choose_backends(
-            opts, cfg, prec, {n: raw[n].path for n in STAGES}, final, settings, data.feeds,
-            {n: raw[n].torch_out for n in STAGES}, lambda n: work.graph("openvino", files[n]),
-            run.step, status, lambda m: run.progress("warn", m), blocks_reader(ref))
+        target = choose_backends(opts, cfg, s, lambda n: work.graph("openvino", files[n]), run,
+                                 blocks_reader(ref))
     except TargetError as e:
         raise BackendChoiceError(str(e)) from None
     parity = {n: fused[n].parity for n in STAGES}
     with run.step("evaluate", "accuracy against the PyTorch fp32 reference"):
-        report = evaluate(ref, data, reference_results(ref, data, opts.reason_tokens, status),
-                          final, prec, opts.reason_tokens, status=status, backends=backends,
-                          settings=settings)
+        report = evaluate(ref, data, reference_results(ref, data, opts.reason_tokens, run.status),
+                          s, opts.reason_tokens, status=run.status)
         report["precision"] = dict(prec)
-        report["backends"] = dict(backends)
+        report["backends"] = dict(s.backends)
         report["backend_fallbacks"] = dict(target.get("fallbacks", {}))
         report["fp32_stage_parity_max_abs"] = parity
         work.save_report(report)
     check_accuracy(report, opts.max_waypoint_error)
     with run.step("write", f"writing the bundle to {opts.out}"):
-        write(opts.out, ref, data, final, prec, settings,
-              {n: fused[n].torch_out for n in STAGES}, report, build_key(opts), target, backends)
+        write(opts.out, ref, s, report, build_key(opts), target)
     with run.step("verify", "verifying the written bundle (runtime.bundle.load_bundle)"):
         bundle = verify(opts.out)
-    sizes = {n: stage_bytes(final[n]) for n in STAGES}
+    sizes = {n: stage_bytes(s.paths[n]) for n in STAGES}
     return BuildResult(Path(opts.out), bundle.manifest, report, sizes, parity, {})
 
 
@@ -428,6 +413,12 @@ class _Steps:
     def step(self, name: str, msg: str) -> "_Timer":
         self.progress("step", msg)
         return _Timer(name, self.timings, self.progress)
+
+    def status(self, msg: str) -> None:
+        self.progress("status", msg)
+
+    def warn(self, msg: str) -> None:
+        self.progress("warn", msg)
 
     def total(self) -> dict[str, float]:
         self.timings["total"] = time.perf_counter() - self.t0

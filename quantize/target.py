@@ -35,6 +35,7 @@ from onnx import helper, numpy_helper
 
 from edge.contract import Precision, StageSpec
 from edge.targets import ONNXRUNTIME, OPENVINO, TARGETS
+from quantize.stage_set import StageSet
 
 MARGIN = 0.10                   # OpenVINO must be >= 10% faster (median) to be chosen,
 # and add at most this much resident memory over onnxruntime's (MB): the loop's memory is
@@ -397,18 +398,18 @@ def accurate_enough(err: dict[str, float], torch_out: dict[str, np.ndarray]) -> 
     return None
 
 
-def _try_openvino(opts, cfg, name: str, prec: dict, fp32_path: Path, ort: Candidate,
-                  dst: Path, feeds: dict, torch_out: dict, step, status, record,
-                  blocks=None) -> Candidate | None:
+def _try_openvino(opts, cfg, name: str, s: StageSet, ort: Candidate, dst: Path, steps,
+                  record, blocks=None) -> Candidate | None:
     """Stage `name`'s OpenVINO candidate, built, run once against PyTorch and (unless
     --backend fixes it) timed against onnxruntime's; None where it has none or loses.
     Raises whatever the optional backend raises."""
     from edge.contract import stage_specs
     spec = stage_specs(cfg)[name]
-    ov = openvino_candidate(name, prec[name], fp32_path, dst, blocks)
+    prec, feeds, torch_out = s.precisions[name], s.feeds[name], s.torch_outs[name]
+    ov = openvino_candidate(name, prec, s.fp32[name], dst, blocks)
     if ov is None:
         if name in opts.backends:
-            raise TargetError(f"no OpenVINO graph for {name} at {prec[name]}")
+            raise TargetError(f"no OpenVINO graph for {name} at {prec}")
         return None
     err = _accuracy(spec, [ort, ov], feeds, torch_out, os.cpu_count() or 1)
     record["error_vs_pytorch"][name] = err
@@ -417,26 +418,23 @@ def _try_openvino(opts, cfg, name: str, prec: dict, fp32_path: Path, ort: Candid
         raise TargetError(why)
     if name in opts.backends:
         return ov
-    with step(f"target.{name}", f"{name}: timing onnxruntime and OpenVINO here"):
+    with steps.step(f"target.{name}", f"{name}: timing onnxruntime and OpenVINO here"):
         ms, mb = measure(cfg, spec, [ort, ov], timing_feeds(spec, feeds), max_t=max_tokens(cfg, name))
     record["measured_ms"][name], record["resident_mb"][name] = ms, mb
     choice = pick(ms, mb)
-    status(f"{name}: onnxruntime {ms[ONNXRUNTIME]:.1f} ms {mb[ONNXRUNTIME]:.0f} MB, "
+    steps.status(f"{name}: onnxruntime {ms[ONNXRUNTIME]:.1f} ms {mb[ONNXRUNTIME]:.0f} MB, "
            f"OpenVINO {ms[OPENVINO]:.1f} ms {mb[OPENVINO]:.0f} MB "
            f"({ov.settings['inference_precision']}) -> {choice}")
     return ov if choice == OPENVINO else None
 
 
-def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: dict[str, Path],
-                    settings: dict[str, dict], feeds: dict[str, dict], torch_outs: dict[str, dict],
-                    openvino_path, step, status, warn=None, blocks=None
-                    ) -> tuple[dict[str, str], dict]:
+def choose_backends(opts, cfg, s: StageSet, openvino_path, steps, blocks=None) -> dict:
     """Each stage's backend for opts.target: an OpenVINO graph (at openvino_path(stage))
     where the target runs OpenVINO and the stage has one, checked against PyTorch's
-    outputs (torch_outs) and timed against onnxruntime's on this host (step(name,
-    message) wraps each timing) unless opts.backends fixes it. Updates final, settings
-    and prec for the stages that move; returns ({stage: backend}, the manifest's target
-    record).
+    outputs (s.torch_outs) and timed against onnxruntime's on this host unless
+    opts.backends fixes it. steps: step(name, message) wraps each timing, status(line),
+    warn(line). Moves the stages that win in s (graph, settings, precision, backend);
+    returns the manifest's target record.
 
     OpenVINO is optional: where it fails to convert, load, run, measure or match PyTorch
     for a stage, that stage keeps onnxruntime, one warn() line names the stage and the
@@ -444,42 +442,39 @@ def choose_backends(opts, cfg, prec: dict, fp32_paths: dict[str, Path], final: d
     OpenVINO fails the build (TargetError, one line). blocks: openvino_candidate's."""
     from edge.contract import STAGES
     from runtime.ov_backend import INSTALL, available, first_line
-    warn = warn or status
-    backends = dict.fromkeys(STAGES, ONNXRUNTIME)
     record = {"name": opts.target, "measured_ms": {}, "resident_mb": {}, "error_vs_pytorch": {},
               "fallbacks": {},
               "rule": f"OpenVINO where >= {MARGIN:.0%} faster and <= {MAX_EXTRA_MB} MB more "
                       f"resident memory, and within twice onnxruntime's error to PyTorch",
               "fixed": dict(opts.backends)}
     if OPENVINO not in TARGETS[opts.target]:
-        return backends, record
+        return record
     if not available():
         if OPENVINO in opts.backends.values():
             raise TargetError(f"--backend asks for OpenVINO, which is not installed or does not "
                               f"import (install it: {INSTALL})")
-        warn(f"OpenVINO is not installed or does not import: every stage stays on "
-               f"onnxruntime (install it: {INSTALL})")
+        steps.warn(f"OpenVINO is not installed or does not import: every stage stays on "
+                   f"onnxruntime (install it: {INSTALL})")
         record["note"] = "OpenVINO not installed when built"
-        return backends, record
+        return record
     for name in STAGES:
         if opts.backends.get(name) == ONNXRUNTIME:
             continue
-        ort = Candidate(ONNXRUNTIME, final[name], settings[name])
+        ort = Candidate(ONNXRUNTIME, s.paths[name], s.settings[name])
         try:
-            ov = _try_openvino(opts, cfg, name, prec, fp32_paths[name], ort, openvino_path(name),
-                               feeds[name], torch_outs[name], step, status, record, blocks)
+            ov = _try_openvino(opts, cfg, name, s, ort, openvino_path(name), steps, record, blocks)
         except Exception as e:        # an optional backend may raise anything: keep onnxruntime
             why = first_line(e)
             if name in opts.backends:
                 raise TargetError(f"--backend {name}=openvino: {why}") from None
             record["fallbacks"][name] = why
-            warn(f"{name}: OpenVINO failed, keeping onnxruntime ({why})")
+            steps.warn(f"{name}: OpenVINO failed, keeping onnxruntime ({why})")
             continue
         if ov is not None:
-            backends[name], final[name] = OPENVINO, ov.path
-            settings[name] = dict(ov.settings, exporter=settings[name].get("exporter"))
-            prec[name] = Precision.FP32 if name == "encoder" else prec[name]
-    return backends, record
+            s.backends[name], s.paths[name] = OPENVINO, ov.path
+            s.settings[name] = dict(ov.settings, exporter=s.settings[name].get("exporter"))
+            s.precisions[name] = Precision.FP32 if name == "encoder" else s.precisions[name]
+    return record
 
 
 if __name__ == "__main__":          # resident_added's child: python -m quantize.target FOLDER

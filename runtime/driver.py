@@ -2,8 +2,8 @@
 prefill, picks the context rows and applies the repeat penalty. No torch.
 
 The runtime's loop and the quantization report (quantize.report) both drive stages
-through it, so the report measures the path that ships. A stage backend is any object
-with encode / backbone / plan / reason_step (runtime.stages.BundleStages; test doubles in
+through it, so the report measures the path that ships. The stage backend is a
+runtime.backend.StageBackend (runtime.stages.BundleStages; test doubles in
 runtime.testing).
 
 - `Planner.plan_tick(frame)` (the loop) and `Planner.plan_inputs(sensors, instruction)`
@@ -36,6 +36,7 @@ from edge.config import TOKENS_PER_FRAME, HistoryConfig, ModelConfig
 from edge.contract import ReasonPhase, Span, stage_specs
 from edge.history import History, apply_repeat_penalty, is_stable, pad_instruction
 from edge.sensors import Frame, Preprocessor
+from runtime.backend import StageBackend
 from runtime.kvcache import KVCache
 from runtime.scheduler import ReasonState
 from runtime.stages import StageError
@@ -79,7 +80,7 @@ class PlanResult:
 class Planner:
     """Frames in, plans out, with the backbone KV cache and the history rules."""
 
-    def __init__(self, stages, cfg: ModelConfig, tokenizer, embeddings: np.ndarray, *,
+    def __init__(self, stages: StageBackend, cfg: ModelConfig, tokenizer, embeddings: np.ndarray, *,
                  history: HistoryConfig | None = None, seed: int = 0,
                  clock: Callable[[], float] = time.perf_counter,
                  preprocess: Callable | None = None):
@@ -241,7 +242,7 @@ class Reasoner:
     stop_at_eos=False: EOS is a token like any other, so an answer runs to its token
     limit (the report counts agreement over exactly n tokens)."""
 
-    def __init__(self, stages, cfg: ModelConfig, tokenizer, embeddings: np.ndarray, *,
+    def __init__(self, stages: StageBackend, cfg: ModelConfig, tokenizer, embeddings: np.ndarray, *,
                  stop_at_eos: bool = True):
         self.stages, self.cfg, self.tok, self.embeddings = stages, cfg, tokenizer, embeddings
         r, d, v = cfg.reasoning, cfg.backbone.dim, cfg.backbone.vocab_size

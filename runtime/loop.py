@@ -300,6 +300,21 @@ class Loop:
         return self.summary
 
 
+MAX_TICKS = 10**9           # run --ticks: ~3 years at 10 Hz; past it is a mistake
+MAX_SECONDS = 1e8           # run --seconds: ~3 years
+
+
+def stop_problem(ticks: int | None, seconds: float | None) -> str | None:
+    """The problem with a run's --ticks / --seconds, or None. NaN compares false with
+    everything, so each bound is written as `lo <= x <= hi` (a NaN fails it): `--seconds
+    nan` ran for ever."""
+    if ticks is not None and not 1 <= ticks <= MAX_TICKS:
+        return f"--ticks must be in 1..{MAX_TICKS}, got {ticks}"
+    if seconds is not None and not 0 < seconds <= MAX_SECONDS:
+        return f"--seconds must be a finite number in (0, {MAX_SECONDS:g}], got {seconds}"
+    return None
+
+
 MODEL_HZ = 10.0             # the rate the model's history is defined at (MODEL_SPEC 5)
 
 

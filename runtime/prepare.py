@@ -168,3 +168,16 @@ def host_note(profile) -> str | None:
     return (f"note: this host is not a {profile.device.name}; running with the {profile.name} "
             f"profile's budget, threads and tick rate on the providers available here. Every "
             f"time below is this host's, not the device's.")
+
+
+def describe(p: Prepared) -> str:
+    """'bundle DIR (preset; precisions; target; on OpenVINO: ...); golden check ok (...)'."""
+    about = [p.bundle.config.name, ", ".join(sorted({s.precision for s in p.bundle.stages.values()}))]
+    if p.bundle.target:
+        about.append(f"target {p.bundle.target}")
+    on_ov = [f"{n} ({p.stages.openvino_precision.get(n, 'f32')})"
+             for n, b in p.stages.backends.items() if b == "openvino"]
+    if on_ov:
+        about.append(f"on OpenVINO: {', '.join(on_ov)}")
+    return (f"bundle {p.bundle_dir} ({'; '.join(about)}); golden check ok "
+            f"(max err {max(p.golden_errors.values()):.2g})")

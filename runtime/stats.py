@@ -151,6 +151,8 @@ class RollingStats:
 # Samples a TickStats holds for its percentiles (the counts, means and maxima cover every
 # sample however long the run). float64 rings, touched only as they fill.
 PLANNING_WINDOW = 1 << 20     # tick latencies: ~29 h at 10 Hz, 8 MB when full
+MAX_PROFILED_TICKS = 1_000_000  # profile --ticks / --warmup-ticks: under PLANNING_WINDOW,
+                                # so every tick's latency stays in the percentiles
 SPAN_WINDOW = 1 << 16         # calls per span name: 512 KB each when full
 ANSWER_WINDOW = 1 << 12       # answers (ticks each spanned)
 SPAN_NAMES = (*Span, Span.reason(ReasonPhase.PREFILL), Span.reason(ReasonPhase.DECODE))

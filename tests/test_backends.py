@@ -310,3 +310,21 @@ def test_a_timed_build_records_its_measurements_and_follows_its_rule(tmp_path):
     assert m["stages"]["plan_heads"]["backend"] == "onnxruntime"
     load_bundle(out)
 
+
+def test_every_stage_backend_implements_the_protocols():
+    """runtime.backend's Protocols: BundleStages and the test doubles are StageBackends,
+    the onnxruntime and OpenVINO per-stage wrappers are StageRunners, method by method
+    with the Protocol's parameter names."""
+    import inspect
+    from runtime.backend import StageBackend, StageRunner
+    from runtime.stages import BundleStages, _Bound, _OvBound
+    from runtime.testing import FakeStages, FaultyStages
+    pairs = [(StageBackend, c) for c in (BundleStages, FakeStages, FaultyStages)]
+    pairs += [(StageRunner, c) for c in (_Bound, _OvBound)]
+    for proto, cls in pairs:
+        assert issubclass(cls, proto), cls
+        for name in ("run",) if proto is StageRunner else ("encode", "backbone", "plan", "reason_step"):
+            want = list(inspect.signature(getattr(proto, name)).parameters)
+            got = list(inspect.signature(getattr(cls, name)).parameters)
+            assert got == want, (cls.__name__, name, got, want)
+    assert not issubclass(object, StageBackend)

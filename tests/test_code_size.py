@@ -41,3 +41,11 @@ def test_commands_define_no_classes_but_argument_types():
              if p.name != "args.py"
              for n in ast.walk(ast.parse(p.read_text())) if isinstance(n, ast.ClassDef)]
     assert not found, "\n".join(found)
+
+
+def test_commands_are_thin():
+    """Issue "a house a newcomer can live in": a command parses its arguments, calls one
+    library function and prints the result; no cli/ module over 150 lines."""
+    found = [f"{p.relative_to(ROOT)} ({n} lines)" for p in sorted((ROOT / "cli").glob("*.py"))
+             if (n := len(p.read_text().splitlines())) > 150]
+    assert not found, "\n".join(found)

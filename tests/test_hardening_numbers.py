@@ -105,7 +105,7 @@ def _outputs(tmp_path, bundle):
         "--trace inside the bundle": (["--trace", str(bundle / "t.json")], "--trace", "inside the bundle"),
         "--report over a bundle file": (["--report", str(bundle / "golden.npz")], "--report",
                                         "inside the bundle"),
-        "--trace unwritable": (["--trace", "/proc/dsdrive.json"], "--trace", "cannot write there"),
+        "--trace unwritable": (["--trace", "/proc/dsdrive.json"], "--trace", "cannot write in"),
         "--report and --trace the same": (["--report", str(tmp_path / "x.json"), "--trace",
                                            str(tmp_path / "x.json")], "must name different files", ""),
     }

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -136,14 +137,16 @@ def test_cli_usage_errors_are_one_line(capsys, argv, needle):
 def test_cli_default_out_is_the_default_bundle(monkeypatch, tmp_path):
     import argparse
     from edge.paths import default_bundle_dir
-    from cli.quantize_cmd import _out_dir, add_quantize_parser
+    from cli.quantize_cmd import add_quantize_parser
+    from training.quantize_job import QuantizeRequest, out_dir
+    _out_dir = lambda a: out_dir(QuantizeRequest(preset=a.preset, precision=a.precision, out=a.out))
     parser = argparse.ArgumentParser()
     add_quantize_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["quantize"])
     assert (args.preset, args.precision, args.out) == ("smol", "default", None)
-    assert _out_dir(args, args.preset) == default_bundle_dir()
+    assert _out_dir(args) == default_bundle_dir()
     args = parser.parse_args(["quantize", "--preset", "tiny", "--precision", "int4"])
-    assert _out_dir(args, args.preset).name == "tiny-int4"
+    assert _out_dir(args).name == "tiny-int4"
 
 
 def test_cli_defaults_are_the_options_defaults():
@@ -154,7 +157,12 @@ def test_cli_defaults_are_the_options_defaults():
     from cli.quantize_cmd import add_quantize_parser
     from cli.train_cmd import add_train_parser
     from edge.config import DEFAULT_PRESET, PRESETS
-    from quantize.measure import parse_args
+    import importlib.util
+    script = Path(__file__).resolve().parents[1] / "bench" / "quantize_variants.py"
+    spec = importlib.util.spec_from_file_location("quantize_variants", script)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    parse_args = bench.parse_args
     from quantize.pipeline import QuantizeOptions
     from training.train import FIT_SCHEDULE, TrainOptions
     parser = argparse.ArgumentParser()

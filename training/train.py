@@ -307,3 +307,17 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
     rep = report_path_for(Path(opts.out))
     _write_json(rep, report)
     return TrainResult(Path(opts.out), rep, report, losses)
+
+
+def result_lines(result) -> list[str]:
+    """What `train` prints at the end: the held-out figures, the files and the time."""
+    r = result.report
+    plan, held = r["heldout"]["planning"], r["heldout"]
+    ans = held["answers"] or {}
+    return [f"held-out ({r['samples']['holdout']} frames): waypoint ADE {plan['ade_m']:.2f} m "
+            f"(constant velocity {plan['cv_ade_m']:.2f} m, ratio {plan['ade_over_cv']:.2f}), "
+            f"final-point p99 {plan['fde_p99_m']:.2f} m",
+            f"answers: teacher-forced token accuracy {held['teacher_forced_token_accuracy']:.1%}"
+            + (f", parse {ans['parse_rate']:.0%} of {ans['answers']}" if ans else ""),
+            f"checkpoint: {result.checkpoint}  report: {result.report_path}  "
+            f"({r['seconds']['total']:.0f} s)"]
