@@ -13,14 +13,14 @@ from typing import Callable
 from edge.contract import TickAction
 from edge.control import SAFE_STOP, Controller, Controls
 from runtime.intake import MAX_BAD_FRAMES
+from runtime.records import Published
 
 
 class Actuation:
-    """Publishes one control a tick to `actuator` (when given) and into the record.
-    summary: counts the bad frames."""
+    """Publishes one control a tick to `actuator` (when given) and returns it."""
 
-    def __init__(self, summary, actuator: Callable[[Controls], None] | None = None):
-        self.summary, self.actuator = summary, actuator
+    def __init__(self, actuator: Callable[[Controls], None] | None = None):
+        self.actuator = actuator
         self.controller = Controller()
         self._bad_streak = 0
         self._last: Controls | None = None    # last planned control (held on a bad frame)
@@ -30,15 +30,15 @@ class Actuation:
         """Before the first tick: a fresh controller."""
         self.controller.reset()
 
-    def publish(self, frame, plan, rec) -> None:
+    def publish(self, frame, plan) -> Published:
         """frame: the tick's (None: bad or late); plan: its PlanResult (None: not planned)."""
-        controls, rec.action = self._choose(frame, plan)
-        if rec.action == TickAction.SAFE_STOP:     # nothing to hold until a new plan
+        controls, action = self._choose(frame, plan)
+        if action == TickAction.SAFE_STOP:         # nothing to hold until a new plan
             self._stopped = True
             self._last = None
-        rec.controls = controls
         if self.actuator is not None:
             self.actuator(controls)
+        return Published(controls, action)
 
     def _choose(self, frame, plan) -> tuple[Controls, TickAction]:
         if plan is not None:
@@ -51,7 +51,6 @@ class Actuation:
         if frame is not None:                      # a good frame, a planning stage failed
             return SAFE_STOP, TickAction.SAFE_STOP
         self._bad_streak += 1                      # a bad frame
-        self.summary.bad_frames += 1
         if self._bad_streak >= MAX_BAD_FRAMES or self._last is None:
             return SAFE_STOP, TickAction.SAFE_STOP
         return self._last, TickAction.HOLD

@@ -63,7 +63,7 @@ def _timed(clock, spans: list, name: str, fn, *args):
 
 # --- planning --------------------------------------------------------------------------
 
-@dataclass
+@dataclass(frozen=True)
 class PlanResult:
     waypoints: np.ndarray           # [5, 2] m, the newest frame's
     p_end: float

@@ -13,6 +13,7 @@ from typing import Callable, Iterable
 
 from edge.sensors import Frame, FrameError, TimestampOrderError, validate
 from runtime.feed import FrameFeed, FrameLate
+from runtime.records import FRAME, LATE, SOURCE, FrameResult
 
 MAX_BAD_FRAMES = 3          # bad frames in a row before SAFE_STOP (and a timeline is adopted)
 RESET_TIMELINE = "sensor timestamps restarted"
@@ -23,12 +24,12 @@ FIRST_FRAME_WAIT_S = 2.0    # s: start() waits this long (after warm-up) for the
 class FrameIntake:
     """The loop's frames. source: an iterable of Frames; feed: read it on a thread (waits
     in real time, so leave it off with a FakeClock); restart(reason): the planner's
-    invalidate, for an adopted timeline; summary: counts late frames."""
+    invalidate, for an adopted timeline."""
 
-    def __init__(self, source: Iterable[Frame], clock: Callable[[], float], summary, *,
+    def __init__(self, source: Iterable[Frame], clock: Callable[[], float], *,
                  deadline_ms: float, feed: bool, restart: Callable[[str], None],
                  first_frame_wait_s: float = FIRST_FRAME_WAIT_S):
-        self.clock, self.summary, self.restart = clock, summary, restart
+        self.clock, self.restart = clock, restart
         self.deadline_ms, self.first_frame_wait_s = deadline_ms, first_frame_wait_s
         self._feed = FrameFeed(source) if feed else None
         self._frames = None if feed else iter(source)
@@ -66,31 +67,28 @@ class FrameIntake:
             pass                                   # a bad first frame is tick 0's fault
         return True
 
-    def take(self, rec, wait_until: float, plan_s: float) -> Frame | None:
-        """The tick's frame, validated; None with rec.fault set for a bad or late one, None
-        with no fault at the source's end. wait_until: s on the clock (the feed waits no
-        longer); plan_s: the planning time it allowed for (named in a late fault)."""
+    def take(self, wait_until: float, plan_s: float) -> FrameResult:
+        """The tick's frame, validated, or the fault that left it without one (`end` at
+        the source's end). wait_until: s on the clock (the feed waits no longer); plan_s:
+        the planning time it allowed for (named in a late fault)."""
         frame = None
         try:
             frame = self._next(wait_until)
             validate(frame, self._prev_ts)
         except StopIteration:
-            return None
+            return FrameResult(end=True)
         except FrameLate as e:
-            rec.fault = f"late frame: {e} of the tick (planning needs ~{plan_s * 1e3:.0f} ms " \
-                        f"of the {self.deadline_ms:g} ms deadline)"
-            self.summary.late_frames += 1
-            return None
+            return FrameResult(fault=f"late frame: {e} of the tick (planning needs "
+                                     f"~{plan_s * 1e3:.0f} ms of the {self.deadline_ms:g} ms "
+                                     f"deadline)", kind=LATE)
         except TimestampOrderError as e:
-            return self._new_timeline(frame, rec, e)
+            return self._new_timeline(frame, e)
         except FrameError as e:
-            rec.fault = f"bad frame: {e}"
-            return None
+            return FrameResult(fault=f"bad frame: {e}", kind=FRAME)
         except Exception as e:                     # a source that fails to read a frame
-            rec.fault = f"source: {type(e).__name__}: {e}"
-            return None
+            return FrameResult(fault=f"source: {type(e).__name__}: {e}", kind=SOURCE)
         self._order_streak, self._refused_ts = 0, None
-        return frame
+        return FrameResult(frame)
 
     def planned(self, frame: Frame) -> None:
         """The frame was planned: the next one must come after its timestamp."""
@@ -107,7 +105,7 @@ class FrameIntake:
             return next(self._frames)
         return self._feed.get(wait_until - self.clock())
 
-    def _new_timeline(self, frame: Frame, rec, err: FrameError) -> Frame | None:
+    def _new_timeline(self, frame: Frame, err: FrameError) -> FrameResult:
         """A frame earlier than the last accepted one is refused, unless it is the
         MAX_BAD_FRAMES-th in a row of frames that go forward among themselves: then the
         sensor's clock restarted (a reboot, a replay rewound), and refusing on would stop
@@ -115,21 +113,19 @@ class FrameIntake:
         try:
             validate(frame)                        # everything but the order
         except FrameError as e:
-            rec.fault = f"bad frame: {e}"
-            return None
+            return FrameResult(fault=f"bad frame: {e}", kind=FRAME)
         ts = float(frame.timestamp)
         forward = self._refused_ts is not None and ts > self._refused_ts
         self._order_streak = self._order_streak + 1 if forward else 1
         self._refused_ts = ts
         if self._order_streak < MAX_BAD_FRAMES:
-            rec.fault = f"bad frame: {err}"
-            return None
-        rec.warning = (f"timestamps went back {self._prev_ts - ts:.3f} s for {self._order_streak} "
-                       f"frames in a row: adopted {ts:.3f} s as the sensor's new timeline")
+            return FrameResult(fault=f"bad frame: {err}", kind=FRAME)
+        warning = (f"timestamps went back {self._prev_ts - ts:.3f} s for {self._order_streak} "
+                   f"frames in a row: adopted {ts:.3f} s as the sensor's new timeline")
         self._prev_ts = None
         self._order_streak, self._refused_ts = 0, None
         self.restart(RESET_TIMELINE)
-        return frame
+        return FrameResult(frame, warning=warning)
 
     def close(self) -> None:
         """Let the reader thread go; no more frames are taken."""

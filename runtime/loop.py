@@ -1,12 +1,13 @@
 """The real-time loop: one implementation serves `run`, the profiler and the tests. No torch.
 
-`Loop.tick()` composes the parts: wait for the tick's slot; take a frame
-(runtime.intake.FrameIntake: validated once, late frames, the sensor's timeline); plan
-(runtime.driver's Planner); publish a control (runtime.actuation.Actuation: plan, hold or
-SAFE_STOP); then reasoning steps in the slack (runtime.reasoning_slot.ReasoningSlot,
-through `runtime.scheduler.decide`). Every tick publishes a control and yields a
-TickRecord (runtime.records) to the observers; the loop's Summary (runtime.summary) is
-one of them.
+`Loop.tick()` composes the parts, each of which returns a frozen result (runtime.records):
+wait for the tick's slot; take a frame (runtime.intake.FrameIntake -> FrameResult:
+validated once, late frames, the sensor's timeline); plan (runtime.driver's Planner ->
+PlanResult); publish a control (runtime.actuation.Actuation -> Published: plan, hold or
+SAFE_STOP); then reasoning steps in the slack (runtime.reasoning_slot.ReasoningSlot ->
+SlotResult, through `runtime.scheduler.decide`). Every tick publishes a control and
+composes one frozen TickRecord from those results; the loop's Summary (runtime.summary)
+folds it in, then the observers see it.
 
 Faults never end the loop: a bad frame holds the last control (SAFE_STOP when there is
 none, or after MAX_BAD_FRAMES in a row); a planning stage that raises gives SAFE_STOP
@@ -40,7 +41,7 @@ from runtime.driver import Planner, PlanResult, Reasoner
 from runtime.intake import FIRST_FRAME_WAIT_S, FrameIntake
 from runtime.memory import MemoryNeed, RssTracker, check_budget, estimate_need, rss_mb
 from runtime.reasoning_slot import ReasoningSlot
-from runtime.records import StartReport, TickRecord
+from runtime.records import STAGE, SlotResult, StartReport, TickRecord, joined
 from runtime.scheduler import PLAN, STEP_KINDS, CostModel, frame_wait_until, plan_costs
 from runtime.summary import Summary
 
@@ -70,21 +71,23 @@ def observer_name(fn: Callable) -> str:
 
 class Observers:
     """The callables that see each TickRecord. One that raises (a full disk under --log,
-    a closed stdout) is counted and its first error kept for the summary and the next
-    tick's warning; it never ends the tick or the loop: the control is already published."""
+    a closed stdout) is counted (`faults`, its first error in `errors`) and noted on the
+    next tick's warning; it never ends the tick or the loop: the control is already
+    published."""
 
-    def __init__(self, fns: Iterable[Callable], summary: Summary):
-        self.fns, self.summary = list(fns), summary
+    def __init__(self, fns: Iterable[Callable]):
+        self.fns = list(fns)
+        self.faults = 0
+        self.errors: dict[str, str] = {}    # observer -> its first error (one line)
         self._note: str | None = None       # an observer's first failure, for the next tick
 
     def add(self, fn: Callable) -> None:
         self.fns.append(fn)
 
-    def carry_note(self, rec: TickRecord) -> None:
-        """Last tick's first failure becomes this tick's warning (seen by the log)."""
-        if self._note:
-            rec.add_warning(self._note)
-            self._note = None
+    def take_note(self) -> str | None:
+        """Last tick's first failure, once: this tick's warning (seen by the log)."""
+        note, self._note = self._note, None
+        return note
 
     def notify(self, rec: TickRecord) -> None:
         for fn in self.fns:
@@ -95,10 +98,10 @@ class Observers:
 
     def _failed(self, fn: Callable, rec: TickRecord, e: Exception) -> None:
         name = observer_name(fn)
-        self.summary.observer_faults += 1
-        if name not in self.summary.observer_errors:
+        self.faults += 1
+        if name not in self.errors:
             msg = f"{type(e).__name__}: {e}".splitlines()[0]
-            self.summary.observer_errors[name] = msg
+            self.errors[name] = msg
             self._note = f"observer {name} failed at tick {rec.tick}: {msg}"
 
 
@@ -135,15 +138,15 @@ class Loop:
         self.planner = Planner(stages, cfg, tokenizer, embeddings, history=o.history,
                                clock=o.clock, preprocess=o.preprocess or _preprocessor(profile, cfg))
         self.reasoner = Reasoner(stages, cfg, tokenizer, embeddings)
-        self.intake = FrameIntake(source, o.clock, self.summary, deadline_ms=self.deadline_ms,
+        self.intake = FrameIntake(source, o.clock, deadline_ms=self.deadline_ms,
                                   feed=o.frame_feed, restart=self.planner.invalidate,
                                   first_frame_wait_s=o.first_frame_wait_s)
-        self.actuation = Actuation(self.summary, o.actuator)
+        self.actuation = Actuation(o.actuator)
         self.plan_costs = plan_costs()                         # frame to control, s
         self.costs = CostModel(rel_margin=ls.safety_margin)    # reasoning steps, s
         self.slot = ReasoningSlot(self.reasoner, self.planner, tokenizer, self.costs,
                                   ls.reasoning_every_ticks, o.clock)
-        self.observers = Observers(o.observers, self.summary)
+        self.observers = Observers(o.observers)
         self._started = False
         self._n = 0                         # the next tick's number
         self._slot = self._t0 = 0.0         # s: the next tick's slot, the first tick's
@@ -198,25 +201,38 @@ class Loop:
         """One tick; None when the source has no more frames."""
         if not self._started:
             raise RuntimeError("Loop.start() must run before the first tick")
-        rec = self._wait_for_slot()
+        n, t_sched, t_start = self._n, *self._wait_for_slot()
         plan_s = self.plan_costs.predict(PLAN)
-        frame = self.intake.take(rec, frame_wait_until(rec.t_sched, rec.t_start,
-                                                       self.deadline_ms / 1e3, self.period_s,
-                                                       plan_s), plan_s)
-        if frame is None and rec.fault is None:
+        got = self.intake.take(frame_wait_until(t_sched, t_start, self.deadline_ms / 1e3,
+                                                self.period_s, plan_s), plan_s)
+        if got.end:
             return None
         t_frame = self.clock()
-        plan = self._plan(frame, rec) if frame is not None else None
-        self.actuation.publish(frame, plan, rec)
+        plan, fault = self._plan(got.frame) if got.frame is not None else (None, None)
+        out = self.actuation.publish(got.frame, plan)
         t_end = self.clock()
         self.intake.prefetch()                     # the next frame is read in the slack
         if plan is not None:
             self.plan_costs.observe(PLAN, t_end - t_frame)
-        self._measure(rec, t_end)
-        next_slot = rec.t_sched + self.period_s
-        if self.reasoning:
-            self.slot.run(rec, plan, next_slot)
-        self._finish(rec, next_slot)
+        latency_ms, rss = (t_end - t_sched) * 1e3, self.memory.tick()
+        missed, over = latency_ms > self.deadline_ms, rss > self.budget_mb
+        next_slot = t_sched + self.period_s
+        blocked = ("deadline missed: no reasoning" if missed else
+                   "over the memory budget: no reasoning" if over else None)
+        why = self.slot.run(n, t_start, plan, blocked, next_slot) if self.reasoning else SlotResult()
+        skipped = self._advance(next_slot)
+        rec = TickRecord(
+            tick=n, t_sched=t_sched, t_start=t_start, late_ms=max(0.0, (t_start - t_sched) * 1e3),
+            planning_ms=(t_end - t_start) * 1e3, latency_ms=latency_ms,
+            deadline_ms=self.deadline_ms, missed=missed, action=out.action,
+            fault=got.fault or fault, warning=joined(got.warning, plan and plan.note,
+                                                     self.observers.take_note()),
+            controls=out.controls, rss_mb=rss, over_budget=over, skipped_slots=skipped,
+            fault_kind=got.kind or (STAGE if fault else None),
+            reason_steps=why.steps, reason_ms=why.ms, reason_tokens=why.tokens,
+            reason_note=why.note, events=why.events,
+            spans=(tuple(plan.spans) if plan else ()) + why.spans, **_plan_fields(got.frame, plan))
+        self._finish(rec)
         return rec
 
     def tick_now(self) -> TickRecord | None:
@@ -225,54 +241,43 @@ class Loop:
         self._slot = self.clock()
         return self.tick()
 
-    def _wait_for_slot(self) -> TickRecord:
+    def _wait_for_slot(self) -> tuple[float, float]:
+        """(the tick's slot, when it started), s on the clock."""
         slot = self._slot
         now = self.clock()
         if now < slot:
             self.sleep(slot - now)
-        t_start = self.clock()
-        return TickRecord(tick=self._n, t_sched=slot, t_start=t_start,
-                          late_ms=max(0.0, (t_start - slot) * 1e3), deadline_ms=self.deadline_ms)
+        return slot, self.clock()
 
-    def _plan(self, frame: Frame, rec: TickRecord) -> PlanResult | None:
+    def _plan(self, frame: Frame) -> tuple[PlanResult | None, str | None]:
+        """(the plan, None), or (None, the stage fault) with a fresh history next tick."""
         try:
             plan = self.planner.plan_tick(frame)
         except Exception as e:
             self.planner.invalidate()
-            rec.fault = f"stage: {type(e).__name__}: {e}"
-            self.summary.stage_faults += 1
-            return None
+            return None, f"stage: {type(e).__name__}: {e}"
         self.intake.planned(frame)
-        if plan.note:
-            rec.add_warning(plan.note)
-        rec.waypoints, rec.p_end, rec.frame_index = plan.waypoints, plan.p_end, plan.frame_index
-        rec.speed = float(frame.speed)
-        rec.reset, rec.attended, rec.spans = plan.reset, plan.attended, plan.spans
-        for name, a, b in plan.spans:
-            rec.stage_ms[name] = rec.stage_ms.get(name, 0.0) + (b - a) * 1e3
-        return plan
+        return plan, None
 
-    def _measure(self, rec: TickRecord, t_end: float) -> None:
-        """The tick's times (t_end: its control published, s) and resident set."""
-        rec.planning_ms = (t_end - rec.t_start) * 1e3
-        rec.latency_ms = (t_end - rec.t_sched) * 1e3
-        rec.missed = rec.latency_ms > self.deadline_ms
-        rec.rss_mb = self.memory.tick()
-        rec.over_budget = rec.rss_mb > self.budget_mb
-
-    def _finish(self, rec: TickRecord, next_slot: float) -> None:
-        now = self.clock()
+    def _advance(self, next_slot: float) -> int:
+        """Move to the next tick's slot; returns the whole slots that passed unused."""
+        now, skipped = self.clock(), 0
         if now > next_slot + self.period_s:        # whole slots passed: start at the latest
-            rec.skipped_slots = int((now - next_slot) // self.period_s)
-            next_slot += rec.skipped_slots * self.period_s
+            skipped = int((now - next_slot) // self.period_s)
+            next_slot += skipped * self.period_s
         self._slot = next_slot
         self._n += 1
-        self.observers.carry_note(rec)
+        return skipped
+
+    def _finish(self, rec: TickRecord) -> None:
+        """The summary folds the record in; the run's own facts beside it; the observers."""
         self.summary.add(rec)
         self.summary.peak_rss_mb = self.memory.peak_mb
         self.summary.rss_growth_mb = self.memory.growth_mb
-        self.summary.wall_s = now - self._t0
+        self.summary.wall_s = self.clock() - self._t0
         self.observers.notify(rec)
+        self.summary.observer_faults = self.observers.faults
+        self.summary.observer_errors = dict(self.observers.errors)
 
     def close(self) -> None:
         """Let the frame reader go (with frame_feed); the loop takes no more frames."""
@@ -298,6 +303,18 @@ class Loop:
                 break
             n += 1
         return self.summary
+
+
+def _plan_fields(frame, plan) -> dict:
+    """The TickRecord fields a plan fills (none without one); stage_ms: its spans, ms."""
+    if plan is None:
+        return {}
+    stage_ms: dict[str, float] = {}
+    for name, a, b in plan.spans:
+        stage_ms[name] = stage_ms.get(name, 0.0) + (b - a) * 1e3
+    return {"waypoints": plan.waypoints, "p_end": plan.p_end, "frame_index": plan.frame_index,
+            "speed": float(frame.speed), "reset": plan.reset, "attended": plan.attended,
+            "stage_ms": stage_ms}
 
 
 MAX_TICKS = 10**9           # run --ticks: ~3 years at 10 Hz; past it is a mistake

@@ -14,7 +14,7 @@ from typing import Callable
 from edge.answer import parse_waypoints
 from edge.contract import ReasonEventKind, Span
 from edge.history import RESET_INSTRUCTION
-from runtime.records import ReasonEvent, TickRecord, rounded_waypoints
+from runtime.records import ReasonEvent, SlotResult, rounded_waypoints
 from runtime.scheduler import CostModel, decide
 
 INSTRUCTION_CHANGED = "instruction changed"
@@ -36,40 +36,43 @@ class ReasoningSlot:
         self.reasoner.warm_up(self.costs.observe if measure else (lambda kind, s: None),
                               self.clock)
 
-    def run(self, rec: TickRecord, plan, next_slot: float) -> None:
-        """This tick's reasoning, after its control is published. plan: the tick's
-        PlanResult (None: not planned); next_slot: s on the clock, when the next tick is due."""
-        r = self.reasoner
+    def run(self, tick: int, t_start: float, plan, blocked: str | None,
+            next_slot: float) -> SlotResult:
+        """This tick's reasoning, after its control is published. tick, t_start (s): the
+        tick's; plan: its PlanResult (None: not planned); blocked: why it may run no step
+        (a missed deadline, over the memory budget) or None; next_slot: s on the clock,
+        when the next tick is due."""
+        r, work = self.reasoner, _Work(tick)
         if plan is not None:
-            self._on_plan(rec, plan)
-        if rec.missed or rec.over_budget:
-            rec.reason_note = "deadline missed: no reasoning" if rec.missed else \
-                "over the memory budget: no reasoning"
+            self._on_plan(work, plan)
+        if blocked:
+            work.note = blocked
         else:
             if not r.active and self._pending and plan is not None:
-                r.start(self.planner, rec.tick, rec.t_start, self._pending)
-                rec.events.append(ReasonEvent(ReasonEventKind.START, rec.tick, self._pending))
+                r.start(self.planner, tick, t_start, self._pending)
+                work.events.append(ReasonEvent(ReasonEventKind.START, tick, self._pending))
                 self._pending = None
-            while r.active and self._step(rec, next_slot):
+            while r.active and self._step(work, next_slot):
                 pass
-        rec.reason_tokens = r.n_tokens if r.active else 0
+        return SlotResult(tuple(work.events), work.steps, work.ms,
+                          r.n_tokens if r.active else 0, work.note, tuple(work.spans))
 
-    def _on_plan(self, rec: TickRecord, plan) -> None:
+    def _on_plan(self, work: "_Work", plan) -> None:
         """A new instruction aborts the answer in flight and starts one; otherwise one
         starts every `every` ticks."""
         if plan.reset == RESET_INSTRUCTION:
             if self.reasoner.active:
                 self.reasoner.abort()
-                rec.events.append(ReasonEvent(ReasonEventKind.ABORT, rec.tick, INSTRUCTION_CHANGED))
+                work.events.append(ReasonEvent(ReasonEventKind.ABORT, work.tick, INSTRUCTION_CHANGED))
             self._pending = INSTRUCTION_CHANGED
-        elif rec.tick % self.every == 0 and self._pending is None:    # every >= 1 (profile)
+        elif work.tick % self.every == 0 and self._pending is None:    # every >= 1 (profile)
             self._pending = f"every {self.every} ticks"
 
-    def _step(self, rec: TickRecord, next_slot: float) -> bool:
+    def _step(self, work: "_Work", next_slot: float) -> bool:
         """One step if it fits; False when the tick's reasoning is over."""
         r = self.reasoner
         d = decide(self.clock(), next_slot, self.costs, r.state)
-        rec.reason_note = d.reason
+        work.note = d.reason
         if not d.run:
             return False
         t0 = self.clock()
@@ -77,16 +80,16 @@ class ReasoningSlot:
             done = r.step()
         except Exception as e:
             r.abort()
-            rec.events.append(ReasonEvent(ReasonEventKind.FAULT, rec.tick, f"{type(e).__name__}: {e}"))
+            work.events.append(ReasonEvent(ReasonEventKind.FAULT, work.tick, f"{type(e).__name__}: {e}"))
             return False
         t1 = self.clock()
         self.costs.observe(d.step, t1 - t0)
         r.compute_s += t1 - t0
-        rec.reason_steps += 1
-        rec.reason_ms += (t1 - t0) * 1e3
-        rec.spans.append((Span.reason(d.step), t0, t1))
+        work.steps += 1
+        work.ms += (t1 - t0) * 1e3
+        work.spans.append((Span.reason(d.step), t0, t1))
         if done:
-            rec.events.append(self._answer_event(rec.tick))
+            work.events.append(self._answer_event(work.tick))
         return True
 
     def _answer_event(self, tick: int) -> ReasonEvent:
@@ -97,3 +100,11 @@ class ReasoningSlot:
         return ReasonEvent(ReasonEventKind.ANSWER, tick, r.why, text=text, tokens=len(ids),
                            waypoints=None if wp is None else rounded_waypoints(wp),
                            ticks=tick - r.started_tick + 1, compute_ms=r.compute_s * 1e3)
+
+
+class _Work:
+    """One tick's reasoning while it runs; frozen into a SlotResult at its end."""
+
+    def __init__(self, tick: int):
+        self.tick, self.events, self.spans = tick, [], []
+        self.steps, self.ms, self.note = 0, 0.0, ""

@@ -1,5 +1,10 @@
-"""What the loop yields: one TickRecord per tick (with its ReasonEvents) and the
-StartReport of its warm-up. No torch.
+"""What the loop's parts give back, and what the loop yields. No torch.
+
+Each part returns a frozen result: the intake a FrameResult, the planner a
+runtime.driver.PlanResult, the actuation a Published control, the reasoning slot a
+SlotResult. The loop composes one frozen TickRecord per tick from them (with its
+ReasonEvents), and runtime.summary.Summary is a fold over the records. StartReport: the
+warm-up's.
 
 `TickRecord.to_dict()` is the `--log` line: every field under its own name, in field
 order, except the few in `_LOG_FIELDS` (renamed, converted or left out). Enum fields
@@ -15,13 +20,40 @@ import numpy as np
 from edge.contract import ReasonEventKind, TickAction
 from runtime.memory import MemoryNeed
 
+# TickRecord.fault_kind: why a tick did not plan. The first three are bad frames.
+FRAME, LATE, SOURCE, STAGE = "frame", "late", "source", "stage"
+BAD_FRAME_KINDS = (FRAME, LATE, SOURCE)
+
 
 def rounded_waypoints(wp) -> list:
     """[5, 2] m -> nested lists at 0.1 mm (float64 first, so no float32 digits leak)."""
     return np.round(np.asarray(wp, np.float64), 4).tolist()
 
 
-@dataclass
+def joined(*notes: str | None) -> str | None:
+    """One warning line from several ('; ' between them), None when there is none."""
+    kept = [n for n in notes if n]
+    return "; ".join(kept) if kept else None
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """The intake's answer for one tick: a validated frame, or why there is none."""
+    frame: object = None              # edge.sensors.Frame, None: none to plan
+    fault: str | None = None          # bad, late or unreadable (one line)
+    kind: str | None = None           # FRAME, LATE or SOURCE with a fault
+    warning: str | None = None        # planned, but on an adopted timeline
+    end: bool = False                 # the source has no more frames
+
+
+@dataclass(frozen=True)
+class Published:
+    """The actuation's control for one tick."""
+    controls: object                  # edge.control.Controls
+    action: TickAction
+
+
+@dataclass(frozen=True)
 class ReasonEvent:
     kind: ReasonEventKind
     tick: int
@@ -33,7 +65,18 @@ class ReasonEvent:
     compute_ms: float = 0.0           # reasoning step time spent on it
 
 
-@dataclass
+@dataclass(frozen=True)
+class SlotResult:
+    """The reasoning slot's work in one tick."""
+    events: tuple = ()                # ReasonEvent
+    steps: int = 0
+    ms: float = 0.0                   # reasoning step time this tick
+    tokens: int = 0                   # progress of the answer in flight (0: none)
+    note: str = ""                    # the scheduler's last reason this tick
+    spans: tuple = ()                 # (Span name, start s, end s)
+
+
+@dataclass(frozen=True)
 class TickRecord:
     tick: int
     t_sched: float                    # s, when the tick was due
@@ -53,20 +96,17 @@ class TickRecord:
     reset: str | None = None
     attended: int = 0
     stage_ms: dict = field(default_factory=dict)      # span name -> ms this tick
-    spans: list = field(default_factory=list)         # (Span name, start s, end s)
+    spans: tuple = ()                 # (Span name, start s, end s)
     reason_steps: int = 0
     reason_ms: float = 0.0
     reason_tokens: int = 0            # progress of the answer in flight (0: none)
     reason_note: str = ""             # the scheduler's last reason this tick
-    events: list = field(default_factory=list)        # ReasonEvent
+    events: tuple = ()                # ReasonEvent
     rss_mb: float = 0.0
     over_budget: bool = False
     skipped_slots: int = 0            # tick slots that passed unused after this tick
     speed: float | None = None        # m/s, the planned frame's ego speed (None: no plan)
-
-    def add_warning(self, note: str) -> None:
-        """Append one line to the tick's warning ('; ' between several)."""
-        self.warning = f"{self.warning}; {note}" if self.warning else note
+    fault_kind: str | None = None     # FRAME, LATE, SOURCE or STAGE with a fault
 
     def to_dict(self) -> dict:
         """The --log line's fields (byte-identical JSON to the hand-written dict it replaced)."""
@@ -90,6 +130,7 @@ _LOG_FIELDS: dict[str, tuple[str | None, Callable | None]] = {
     "controls": ("controls", _controls),
     "waypoints": ("waypoints", lambda wp: None if wp is None else rounded_waypoints(wp)),
     "spans": (None, None),                  # the trace's, not the log's
+    "fault_kind": (None, None),             # the summary's; the fault says it in words
     "events": ("events", lambda events: [asdict(e) for e in events]),
     "rss_mb": ("rss_mb", lambda mb: round(mb, 2)),
 }

@@ -2,6 +2,7 @@
 faults, failed observers, why it stopped, the resident set's peak and growth). No torch."""
 from __future__ import annotations
 
+from runtime.records import BAD_FRAME_KINDS, LATE, STAGE
 from runtime.stats import PLANNING_WINDOW, TickStats
 
 
@@ -14,12 +15,20 @@ class Summary(TickStats):
 
     def __init__(self, planning_window: int = PLANNING_WINDOW):
         super().__init__(planning_window=planning_window)
-        self.bad_frames = self.late_frames = self.stage_faults = 0   # counted by the loop's parts
+        self.bad_frames = self.late_frames = self.stage_faults = 0   # from the records
+        # the run's own facts, set by the loop beside the fold:
         self.observer_faults = 0                # observer calls that raised (log, status line)
         self.observer_errors: dict[str, str] = {}   # observer -> its first error (one line)
         self.stopped_by: str | None = None      # why run() stopped early (SIGTERM, SIGINT)
         self.peak_rss_mb = self.rss_growth_mb = self.baseline_rss_mb = 0.0   # RssTracker's
         self.wall_s = 0.0
+
+    def add(self, rec) -> None:
+        """Fold one TickRecord in: TickStats' figures, and the faults by kind."""
+        super().add(rec)
+        self.bad_frames += rec.fault_kind in BAD_FRAME_KINDS
+        self.late_frames += rec.fault_kind == LATE
+        self.stage_faults += rec.fault_kind == STAGE
 
     @property
     def tokens_per_s(self) -> float | None:

@@ -547,3 +547,28 @@ def test_history_keeps_its_seconds_at_another_tick_rate():
     assert five.max_frames_in_sequence == h.max_frames_in_sequence
     slow = history_at(h, 0.5)
     assert slow.stride == 1 and slow.max_frames_in_sequence <= h.max_frames_in_sequence
+
+
+def test_the_loops_parts_return_frozen_results():
+    """Issue "a house a newcomer can live in": each part of the loop gives back a frozen
+    result (intake -> FrameResult, planner -> PlanResult, actuation -> Published,
+    reasoning slot -> SlotResult) and takes no TickRecord; the loop composes the frozen
+    TickRecord, and the summary folds the records."""
+    import dataclasses
+    import inspect
+    import typing
+    from runtime.actuation import Actuation
+    from runtime.driver import Planner, PlanResult
+    from runtime.intake import FrameIntake
+    from runtime.reasoning_slot import ReasoningSlot
+    from runtime.records import FrameResult, Published, ReasonEvent, SlotResult, TickRecord
+    for cls in (FrameResult, PlanResult, Published, SlotResult, TickRecord, ReasonEvent):
+        assert dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen, cls
+    rec = TickRecord(tick=0, t_sched=0.0, t_start=0.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        rec.fault = "x"
+    for method, result in ((FrameIntake.take, FrameResult), (Planner.plan_tick, PlanResult),
+                           (Actuation.publish, Published), (ReasoningSlot.run, SlotResult)):
+        hints = typing.get_type_hints(method)
+        assert hints["return"] is result, method
+        assert "rec" not in inspect.signature(method).parameters, method
