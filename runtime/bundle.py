@@ -7,11 +7,9 @@ an ONNX external-data location that does any of those or is not hashed in the ma
 and a manifest I/O table that disagrees with the design table for its model config.
 `check_session_io` then holds each onnxruntime session to the manifest's table.
 
-External-data locations are read with the small protobuf walker below, not with the
-`onnx` package (not part of the on-device install): it visits every TensorProto the
-ONNX schema can hold (initializers, sparse initializers, node attributes, subgraphs,
-functions, training graphs) and reads only their `external_data` entries, skipping raw
-payloads by length, so a large inline-weight file costs a scan of its headers only.
+External-data locations are read through the onnx package's protobuf (a base
+dependency): every TensorProto the model holds, found by reflection, and only their
+`external_data` entries.
 """
 from __future__ import annotations
 
@@ -442,84 +440,37 @@ def onnx_external_locations(path: Path) -> list[str]:
 
 def onnx_external_locations_in(model: bytes) -> list[str]:
     """onnx_external_locations of an ONNX model's bytes (read, never memory-mapped: a
-    file truncated while mapped is a SIGBUS)."""
+    file truncated while mapped is a SIGBUS), parsed by the onnx package's protobuf."""
+    import onnx
+    from google.protobuf.message import DecodeError
     if not model:
         raise ValueError("empty file")
+    try:
+        proto = onnx.ModelProto.FromString(model)
+    except (DecodeError, RecursionError) as e:
+        raise ValueError(f"not an ONNX protobuf ({_first_line(e) or 'cannot parse it'})") from None
     out: list[str] = []
-    _walk(memoryview(model), 0, len(model), "model", out)
+    _tensor_locations(proto, onnx.TensorProto, out)
     return out
 
 
-# message -> {field number: message type of that (repeated) field}; only the paths that
-# can reach a TensorProto. Field numbers from onnx/onnx.proto (IR version 10).
-_SCHEMA = {
-    "model": {7: "graph", 20: "training", 25: "function"},
-    "training": {1: "graph", 2: "graph"},
-    "function": {7: "node"},
-    "graph": {1: "node", 5: "tensor", 15: "sparse"},
-    "node": {5: "attribute"},
-    "attribute": {5: "tensor", 6: "graph", 10: "tensor", 11: "graph", 22: "sparse", 23: "sparse"},
-    "sparse": {1: "tensor", 2: "tensor"},
-}
-_TENSOR_EXTERNAL_DATA = 13       # TensorProto.external_data: repeated StringStringEntryProto
-
-
-def _walk(buf, start: int, end: int, kind: str, out: list[str], depth: int = 0) -> None:
+def _tensor_locations(msg, tensor_type, out: list[str], depth: int = 0) -> None:
+    """Every TensorProto under msg, wherever the schema lets one sit (initializers, sparse
+    initializers, node attributes, subgraphs, functions, training graphs): by reflection
+    over the message's set fields, so no place is left out."""
     if depth > 64:
         raise ValueError("nesting too deep")
-    for field, wire, value in _fields(buf, start, end):
-        if wire != 2:
-            continue
-        if kind == "tensor":
-            if field == _TENSOR_EXTERNAL_DATA:
-                entry = {f: bytes(buf[s:e]) for f, w, (s, e) in
-                         ((f, w, v) for f, w, v in _fields(buf, *value) if w == 2)}
-                if entry.get(1) == b"location":
-                    try:
-                        out.append(entry.get(2, b"").decode("utf-8"))
-                    except UnicodeDecodeError:
-                        raise ValueError("external data location is not UTF-8") from None
-            continue
-        child = _SCHEMA[kind].get(field)
-        if child:
-            _walk(buf, value[0], value[1], child, out, depth + 1)
-
-
-def _varint(buf, i: int) -> tuple[int, int]:
-    result = shift = 0
-    while True:
-        if i >= len(buf):
-            raise ValueError("truncated varint")
-        b = buf[i]
-        i += 1
-        result |= (b & 0x7F) << shift
-        if not b & 0x80:
-            return result, i
-        shift += 7
-        if shift > 63:
-            raise ValueError("varint too long")
-
-
-def _fields(buf, start: int, end: int):
-    """(field number, wire type, value) of one message; value is (start, end) for wire 2."""
-    i = start
-    while i < end:
-        key, i = _varint(buf, i)
-        field, wire = key >> 3, key & 7
-        if wire == 0:
-            value, i = _varint(buf, i)
-        elif wire == 1:
-            value, i = None, i + 8
-        elif wire == 5:
-            value, i = None, i + 4
-        elif wire == 2:
-            n, i = _varint(buf, i)
-            value, i = (i, i + n), i + n
-        else:
-            raise ValueError(f"unsupported protobuf wire type {wire}")
-        if i > end:
-            raise ValueError("truncated message")
-        yield field, wire, value
+    if isinstance(msg, tensor_type):
+        for entry in msg.external_data:
+            if entry.key == "location":
+                if not isinstance(entry.value, str):   # upb gives bytes that are not UTF-8
+                    raise ValueError("external data location is not UTF-8")
+                out.append(entry.value)
+        return
+    for fd, value in msg.ListFields():
+        if fd.message_type is not None:
+            for child in (value if fd.is_repeated else (value,)):
+                _tensor_locations(child, tensor_type, out, depth + 1)
 
 
 class _Accuracy:
