@@ -5,8 +5,6 @@ quantize/ and profiles/. This module imports no torch, so the runtime can read i
 """
 from __future__ import annotations
 
-import math
-import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 
 # Sensor geometry (MODEL_SPEC section 2). Fixed for every preset: the runtime's
@@ -154,12 +152,21 @@ class ModelConfig:
         return asdict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "ModelConfig":
-        """Build from `to_dict()`'s layout, checked: ConfigError names the first bad field
-        (`backbone.n_heads`), for a wrong type, a value out of LIMITS or a broken
-        cross-field rule (see `check_config`). Every field is required, none unknown."""
-        cfg = _build(ModelConfig, d, "")
-        check_config(cfg)
+    def from_dict(d: dict, where: str = "") -> "ModelConfig":
+        """Build from `to_dict()`'s layout, checked against the declared field types
+        (edge.schema: every field required, none unknown), LIMITS and the cross-field
+        rules (check_config); ConfigError names the first bad field after `where`
+        (`model.backbone.n_heads`)."""
+        from edge.schema import JSON_WORDS, SchemaError, convert
+        try:
+            cfg = convert(d, ModelConfig, JSON_WORDS, required=True, prefix=where)
+        except SchemaError as e:
+            raise ConfigError(str(e)) from None
+        _check_limits(cfg, where)
+        try:
+            check_config(cfg)
+        except ConfigError as e:
+            raise ConfigError(f"{where}{e}") from None
         return cfg
 
 
@@ -187,70 +194,25 @@ LIMITS: dict[str, tuple[float, float]] = {
 }
 
 
-def _hints(cls) -> dict:
-    return typing.get_type_hints(cls)
-
-
-def _build(cls, d, where: str):
-    """cls(**d) with every field type-checked; nested dataclasses built in turn."""
-    if not isinstance(d, dict):
-        raise ConfigError(f"{where.rstrip('.') or 'model'} must be an object, got "
-                          f"{type(d).__name__}")
-    names = [f.name for f in fields(cls)]
-    unknown = [k for k in d if k not in names]
-    if unknown:
-        raise ConfigError(f"{where}{unknown[0]} is not a field (known: {', '.join(names)})")
-    hints, values = _hints(cls), {}
-    for name in names:
-        if name not in d:
-            raise ConfigError(f"{where}{name} is missing")
-        values[name] = _value(hints[name], d[name], where + name)
-    return cls(**values)
-
-
-def _value(kind, v, where: str):
-    origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if v is None and type(None) in args:
-            return None
-        kind = next(a for a in args if a is not type(None))
-        origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if hasattr(kind, "__dataclass_fields__"):
-        return _build(kind, v, where + ".")
-    if origin is tuple:
-        if not isinstance(v, (list, tuple)) or not v or len(v) > 16:
-            raise ConfigError(f"{where} must be a list of 1 to 16 numbers, got {v!r:.60}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_number(args[0], x, where) for x in v)
-        if len(v) != len(args):
-            raise ConfigError(f"{where} must have {len(args)} items, got {len(v)}")
-        return tuple(_number(a, x, where) for a, x in zip(args, v))
-    if kind is str:
-        if not isinstance(v, str) or not v.strip() or len(v) > 200:
-            raise ConfigError(f"{where} must be a non-empty string, got {v!r:.60}")
-        return v
-    if kind is bool:
-        if not isinstance(v, bool):
-            raise ConfigError(f"{where} must be true or false, got {v!r:.60}")
-        return v
-    return _number(kind, v, where)
-
-
-def _number(kind, v, where: str):
-    if kind is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(f"{where} must be an integer, got {v!r:.60}")
-        lo, hi = LIMITS.get(where, (1, MAX_INT))
-    elif kind is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ConfigError(f"{where} must be a finite number, got {v!r:.60}")
-        v = float(v)
-        lo, hi = LIMITS.get(where, (-1e9, 1e9))
-    else:
-        raise AssertionError(kind)
-    if not lo <= v <= hi:
-        raise ConfigError(f"{where} must be in [{lo:g}, {hi:g}], got {v!r}")
-    return v
+def _check_limits(obj, where: str, path: str = "") -> None:
+    """Every number within LIMITS (ints 1..MAX_INT, floats within 1e9 unless named), every
+    list 1 to 16 items, every string 1 to 200 characters and not blank. where: the
+    messages' prefix; path: the LIMITS key so far."""
+    for f in fields(obj):
+        v, name = getattr(obj, f.name), f"{path}{f.name}"
+        key = where + name
+        if hasattr(v, "__dataclass_fields__"):
+            _check_limits(v, where, name + ".")
+            continue
+        if isinstance(v, tuple) and not 1 <= len(v) <= 16:
+            raise ConfigError(f"{key} must be a list of 1 to 16 numbers, got {len(v)} items")
+        for x in v if isinstance(v, tuple) else (v,):
+            if isinstance(x, str) and (not x.strip() or len(x) > 200):
+                raise ConfigError(f"{key} must be a non-empty string, got {x!r:.60}")
+            if isinstance(x, (int, float)) and not isinstance(x, bool):
+                lo, hi = LIMITS.get(name, (1, MAX_INT) if isinstance(x, int) else (-1e9, 1e9))
+                if not lo <= x <= hi:
+                    raise ConfigError(f"{key} must be in [{lo:g}, {hi:g}], got {x!r}")
 
 
 def _divides(a: int, b: int, what: str) -> None:

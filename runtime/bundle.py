@@ -17,19 +17,18 @@ import math
 import re
 import zipfile
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import numpy as np
 
 from edge.config import ConfigError, ModelConfig
 from edge.files import ZIP_MAGIC, read_npy, read_npy_header
+from edge.schema import JSON_WORDS, SchemaError, convert
 from edge.targets import BACKENDS, ONNXRUNTIME, TARGETS
 from edge.contract import (FORMAT, MANIFEST, STAGES, TOKENIZER_CONFIG, VERSION, Precision,
                            TensorSpec, io_mismatch, sha256_file, stage_specs)
 
-REQUIRED_KEYS = ("format", "version", "preset", "model", "stages", "embeddings", "tokenizer",
-                 "golden", "files")
 STAGE_PRECISIONS = tuple(Precision)  # what quantize writes
 MANIFEST_MAX_BYTES = 16 << 20         # a real manifest is a few KB
 MANIFEST_MAX_DEPTH = 32               # nesting of objects and lists (ours: 6)
@@ -95,9 +94,9 @@ def load_bundle(root: str | Path, verify_hashes: bool = True) -> Bundle:
     manifest = _read_manifest(root)
     files = _check_files(root, real_root, manifest["files"], verify_hashes)
     try:
-        cfg = ModelConfig.from_dict(manifest["model"])
+        cfg = ModelConfig.from_dict(manifest["model"], "model.")
     except ConfigError as e:
-        raise BundleError(f"{root / MANIFEST}: model.{e}") from None
+        raise BundleError(f"{root / MANIFEST}: {e}") from None
     stages = _read_stages(root, real_root, manifest["stages"], files, cfg)
     emb = _read_embeddings(root, real_root, manifest["embeddings"], files, cfg)
     tok = _listed(root, real_root, manifest["tokenizer"], files, "tokenizer")
@@ -208,21 +207,32 @@ def _read_manifest(root: Path) -> dict:
             raise BundleError(f"{path}: manifest version {version} is newer than this runtime "
                               f"reads ({VERSION}); upgrade dsdrive-edge")
         raise BundleError(f"{path}: unknown manifest version {version!r} (this runtime reads {VERSION})")
-    missing = [k for k in REQUIRED_KEYS if k not in manifest]
-    if missing:
-        raise BundleError(f"{path}: missing keys {', '.join(missing)}")
-    if not isinstance(manifest["files"], dict) or not isinstance(manifest["stages"], dict):
-        raise BundleError(f"{path}: files and stages must be objects")
-    for key in ("weights", "versions"):
-        if not isinstance(manifest.get(key, {}), dict) or not all(
-                isinstance(v, str) for v in manifest.get(key, {}).values()):
-            raise BundleError(f"{path}: {key} must be an object of strings")
-    for key in ("created", "preset"):
-        if not isinstance(manifest.get(key, ""), str):
-            raise BundleError(f"{path}: {key} must be a string")
-    if not isinstance(manifest.get("accuracy", {}), dict):
-        raise BundleError(f"{path}: accuracy must be an object")
+    try:
+        convert(manifest, ManifestHead, JSON_WORDS)
+    except SchemaError as e:
+        raise BundleError(f"{path}: {e}") from None
     return manifest
+
+
+@dataclass(frozen=True)
+class ManifestHead:
+    """manifest.json's top level as quantize writes it (docs/design.md), declared; the
+    model config, stages, files, golden set and accuracy have their own readers below."""
+    format: str
+    version: int
+    preset: str
+    model: dict
+    stages: dict[str, dict]
+    embeddings: dict
+    tokenizer: str
+    golden: dict
+    files: dict[str, dict]
+    created: str = ""
+    versions: dict[str, str] = field(default_factory=dict)
+    weights: dict[str, str] = field(default_factory=dict)
+    accuracy: dict = field(default_factory=dict)
+    target: dict | None = None
+    build: dict | None = None
 
 
 def safe_path(root: Path, real_root: Path, rel: object, what: str, base: Path | None = None) -> Path:

@@ -3,7 +3,8 @@
 A profile is a TOML file. The shipped ones live in the `profiles` package
 (`profiles/*.toml`, named by stem: `orin`, `cpu-2core`, ...); a user's own file is named
 by path (anything ending in `.toml` or containing a path separator). It is parsed once,
-at the edge of the program, into frozen dataclasses.
+at the edge of the program, into frozen dataclasses whose field types are the schema
+(msgspec constraints, checked by edge.schema).
 
 Validation is strict and every failure is one `ProfileError` line that names the file
 and the `table.key`: malformed TOML (with the parser's line and column), a missing or
@@ -31,7 +32,6 @@ Schema (version 1): see `profiles/orin.toml` for a commented example.
 """
 from __future__ import annotations
 
-import math
 import os
 import platform
 import tomllib
@@ -39,8 +39,11 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Callable, Mapping
+from typing import Annotated, Any, Literal, Mapping
 
+from msgspec import Meta
+
+from edge.schema import TEXT, SchemaError, convert
 from edge.targets import BACKENDS, ONNXRUNTIME
 
 SCHEMA_VERSION = 1
@@ -52,21 +55,35 @@ class ProfileError(ValueError):
     """A profile that cannot be used; the message is one line naming file and key."""
 
 
+# SIMD classes, slowest first per architecture: what decides which kernels a host runs.
+# x86: avx2 (AVX2 + FMA, no AVX-512), avx512 (AVX-512 with VNNI and BF16), amx (Intel AMX
+# tiles: int8 and bf16 matrix units); arm: neon. A host with less than avx2 is "baseline".
+ISA_CLASSES = ("baseline", "avx2", "avx512", "amx", "neon")
+# Every number a profile gives is bounded on both sides, so no product or quotient the
+# runtime forms from it overflows or rounds to nothing (1e-300 Hz made the period inf).
+def _num(kind, **bounds):
+    return Annotated[kind, Meta(**bounds)]
+
+
+Text = Annotated[str, Meta(min_length=TEXT[0], max_length=TEXT[1], pattern=r"\S")]   # not blank
+Settings = Mapping[str, Any]        # a backend's own settings: scalars, passed on unchecked
+
+
 @dataclass(frozen=True)
 class Device:
     """Published facts of the target device. Peaks are dense (no structured sparsity)."""
-    name: str
-    memory_gb: float          # total, shared by CPU and GPU on Jetson
-    bandwidth_gbs: float      # DRAM peak, GB/s (1e9 bytes/s)
-    int8_tops: float          # whole module, dense, 1e12 ops/s (DLA included)
-    dla_int8_tops: float      # the part of int8_tops on the DLAs (0 when none)
-    fp16_tflops: float        # GPU tensor cores (or the CPU's fp16 SIMD), dense
-    fp32_tflops: float        # CUDA cores (or the CPU's fp32 SIMD)
-    cpu_cores: int
-    cpu_name: str
-    arch: str                 # platform.machine() of the device: "aarch64", "x86_64"
-    tegra: bool               # a Jetson (has /etc/nv_tegra_release)
-    isa: str = "neon"         # the device's SIMD class (ISA_CLASSES), from /proc/cpuinfo
+    name: Text
+    memory_gb: _num(float, gt=0, le=1e5)          # total, shared by CPU and GPU on Jetson
+    bandwidth_gbs: _num(float, gt=0, le=1e5)      # DRAM peak, GB/s (1e9 bytes/s)
+    int8_tops: _num(float, gt=0, le=1e6)          # whole module, dense, 1e12 ops/s (DLA in)
+    dla_int8_tops: _num(float, ge=0, le=1e6)      # the part of int8_tops on the DLAs (0: none)
+    fp16_tflops: _num(float, gt=0, le=1e6)        # GPU tensor cores (or the CPU's fp16 SIMD)
+    fp32_tflops: _num(float, gt=0, le=1e6)        # CUDA cores (or the CPU's fp32 SIMD)
+    cpu_cores: _num(int, ge=1, le=4096)
+    cpu_name: Text
+    arch: Literal["aarch64", "x86_64"]            # platform.machine() of the device
+    tegra: bool                                   # a Jetson (has /etc/nv_tegra_release)
+    isa: Literal[ISA_CLASSES]                     # the device's SIMD class, from /proc/cpuinfo
 
     def peak_ops_per_s(self, precision: str) -> float:
         """Dense peak, ops/s, that onnxruntime's providers can reach at `precision`.
@@ -86,21 +103,43 @@ class Device:
 @dataclass(frozen=True)
 class RuntimeSettings:
     providers: tuple[str, ...]                # onnxruntime EP names, most preferred first
-    intra_op_threads: int
-    inter_op_threads: int
-    provider_options: Mapping[str, Mapping[str, Any]] = field(hash=False)  # EP -> options (read-only)
-    backends: tuple[str, ...] = (ONNXRUNTIME,)      # stage backends, edge.targets
-    openvino: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}), hash=False)
+    intra_op_threads: _num(int, ge=1, le=4096)
+    inter_op_threads: _num(int, ge=1, le=4096)
+    provider_options: Mapping[str, Settings] = field(default_factory=dict, hash=False)  # EP -> its options
+    backends: tuple[str, ...] = (ONNXRUNTIME,)      # stage backends (edge.targets), preferred first
+    openvino: Settings = field(default_factory=dict, hash=False)  # the CPU plugin's settings
+
+    def __post_init__(self):
+        p = self.providers
+        bad = [x for x in p if not x.endswith("ExecutionProvider")]
+        why = ("must list at least one provider" if not p else "lists a provider twice"
+               if len(set(p)) != len(p) else bad and f"{bad[0]!r} is not an onnxruntime "
+                                                     f"provider name (…ExecutionProvider)")
+        if why:
+            raise ValueError(f"providers {why}")
+        b = self.backends
+        if not b or len(set(b)) != len(b) or not set(b) <= set(BACKENDS):
+            raise ValueError(f"backends must list, once each, some of {', '.join(BACKENDS)}, "
+                             f"got {list(b)!s:.60}")
+        for ep, opts in self.provider_options.items():
+            if ep not in p:
+                raise ValueError(f"provider_options.{ep} names a provider not in "
+                                 f"runtime.providers")
+            _scalars(opts, f"provider_options.{ep}")
+        _scalars(self.openvino, "openvino")
+        _read_only(self, "provider_options", {k: MappingProxyType(dict(v))
+                                              for k, v in self.provider_options.items()})
+        _read_only(self, "openvino", self.openvino)
 
 
 @dataclass(frozen=True)
 class LoopSettings:
-    tick_hz: float
-    planning_deadline_ms_p99: float           # p99 of the planning tick must stay under this
-    memory_budget_mb: float                   # resident set limit, MB (2**20 bytes)
-    reasoning_every_ticks: int                # start an answer every N ticks
-    reasoning_answer_s: float                 # a full answer must complete within this
-    safety_margin: float                      # the scheduler inflates predicted step costs by (1 + this)
+    tick_hz: _num(float, ge=0.01, le=1000)               # a 100 s to a 1 ms period
+    planning_deadline_ms_p99: _num(float, gt=0, le=1e5)  # p99 of the planning tick, ms
+    memory_budget_mb: _num(float, gt=0, le=1e8)          # resident set limit, MB (2**20 bytes)
+    reasoning_every_ticks: _num(int, ge=1, le=1_000_000)  # start an answer every N ticks
+    reasoning_answer_s: _num(float, gt=0, le=3600)       # a full answer must complete within
+    safety_margin: _num(float, ge=0, lt=1)   # the scheduler inflates step costs by (1 + this)
 
     @property
     def tick_period_ms(self) -> float:
@@ -110,10 +149,43 @@ class LoopSettings:
 @dataclass(frozen=True)
 class Projection:
     """How host-counted work is projected to the device (see runtime.verdict.project)."""
-    compute_efficiency: Mapping[str, float] = field(hash=False)  # precision -> fraction of peak, (0, 1]
-    bandwidth_efficiency: float               # fraction of bandwidth_gbs reached, (0, 1]
-    int4_compute: str                         # the peak int4 (weight-only) work runs at
-    node_overhead_us: float                   # fixed cost per ONNX node that does work
+    compute_efficiency: Mapping[str, float] = field(hash=False)  # precision -> fraction of peak
+    bandwidth_efficiency: _num(float, gt=0, le=1)  # fraction of bandwidth_gbs reached
+    int4_compute: Literal["fp32", "fp16", "int8"]  # the peak int4 (weight-only) work runs at
+    node_overhead_us: _num(float, ge=0, le=1e6)    # fixed cost per ONNX node that does work
+
+    def __post_init__(self):
+        e = self.compute_efficiency
+        missing, unknown = [p for p in PRECISIONS if p not in e], [k for k in e if k not in PRECISIONS]
+        if missing or unknown:
+            raise ValueError(f"compute_efficiency needs exactly the keys {', '.join(PRECISIONS)}"
+                             + (f"; missing {', '.join(missing)}" if missing else "")
+                             + (f"; unknown {', '.join(unknown)}" if unknown else ""))
+        for p in PRECISIONS:
+            if not 0 < e[p] <= 1:
+                raise ValueError(f"compute_efficiency.{p} must be in (0, 1], got {e[p]!r}")
+        _read_only(self, "compute_efficiency", {p: float(e[p]) for p in PRECISIONS})
+
+
+def _scalars(table: Mapping, key: str) -> None:
+    for k, x in table.items():
+        if not isinstance(x, (str, int, float, bool)):
+            raise ValueError(f"{key}.{k} must be a string, number or bool, got "
+                             f"{type(x).__name__}")
+
+
+def _read_only(obj, name: str, value: dict) -> None:
+    object.__setattr__(obj, name, MappingProxyType(dict(value)))   # frozen: set once, here
+
+
+@dataclass(frozen=True)
+class _Document:
+    """A profile file as written (the TOML's tables)."""
+    version: int
+    device: Device
+    runtime: RuntimeSettings
+    loop: LoopSettings
+    projection: Projection
 
 
 @dataclass(frozen=True)
@@ -146,192 +218,7 @@ def _plain(x):
     return x
 
 
-# ---- schema: table -> key -> (kind, range check) --------------------------------------
-
-def _positive(v, hi: float = 1e9):
-    return "must be > 0" if not v > 0 else None if v <= hi else f"must be at most {hi:g}"
-
-
-def _non_negative(v, hi: float = 1e9):
-    return "must be >= 0" if not v >= 0 else None if v <= hi else f"must be at most {hi:g}"
-
-
-def _at_least_one(v, hi: int = 4096):
-    return "must be >= 1" if not v >= 1 else None if v <= hi else f"must be at most {hi}"
-
-
-def _upto(check, hi):
-    """check with an upper bound: every number a profile gives is also bounded above, so
-    no product or quotient the runtime forms from it overflows or rounds to nothing."""
-    return lambda v: check(v, hi)
-
-
-def _tick_hz(v):
-    # 1000 Hz: a 1 ms period; 0.01 Hz: a 100 s period (1e-300 Hz made the period inf)
-    return "must be > 0" if not v > 0 else None if 0.01 <= v <= 1000 else "must be in [0.01, 1000] Hz"
-
-
-def _fraction(v):
-    return None if 0 < v <= 1 else "must be in (0, 1]"
-
-
-def _margin(v):
-    return None if 0 <= v < 1 else "must be in [0, 1)"
-
-
-def _non_empty(v):
-    return None if v.strip() and len(v) <= 200 else "must be 1 to 200 characters"
-
-
-def _int4_compute(v):
-    return None if v in ("fp32", "fp16", "int8") else "must be one of fp32, fp16, int8"
-
-
-def _arch(v):
-    return None if v in ("aarch64", "x86_64") else "must be aarch64 or x86_64"
-
-
-# SIMD classes, slowest first per architecture: what decides which kernels a host runs.
-# x86: avx2 (AVX2 + FMA, no AVX-512), avx512 (AVX-512 with VNNI and BF16), amx (Intel AMX
-# tiles: int8 and bf16 matrix units); arm: neon. A host with less than avx2 is "baseline".
-ISA_CLASSES = ("baseline", "avx2", "avx512", "amx", "neon")
-
-
-def _isa(v):
-    return None if v in ISA_CLASSES else f"must be one of {', '.join(ISA_CLASSES)}"
-
-
-def _providers(v):
-    if not v:
-        return "must list at least one provider"
-    if len(set(v)) != len(v):
-        return "lists a provider twice"
-    bad = [p for p in v if not p.endswith("ExecutionProvider")]
-    return f"{bad[0]!r} is not an onnxruntime provider name (…ExecutionProvider)" if bad else None
-
-
-def _efficiencies(v):
-    for p, x in v.items():
-        if not 0 < x <= 1:
-            return f"{p} must be in (0, 1]"
-    return None
-
-
-Check = Callable[[Any], "str | None"]
-_SCHEMA: dict[str, dict[str, tuple[str, Check | None]]] = {
-    "device": {
-        "name": ("str", _non_empty),
-        "memory_gb": ("float", _upto(_positive, 1e5)),           # GB
-        "bandwidth_gbs": ("float", _upto(_positive, 1e5)),       # GB/s
-        "int8_tops": ("float", _upto(_positive, 1e6)),
-        "dla_int8_tops": ("float", _upto(_non_negative, 1e6)),
-        "fp16_tflops": ("float", _upto(_positive, 1e6)),
-        "fp32_tflops": ("float", _upto(_positive, 1e6)),
-        "cpu_cores": ("int", _at_least_one),
-        "cpu_name": ("str", _non_empty),
-        "arch": ("str", _arch),
-        "tegra": ("bool", None),
-        "isa": ("str", _isa),
-    },
-    "runtime": {
-        "providers": ("str_list", _providers),
-        "intra_op_threads": ("int", _at_least_one),
-        "inter_op_threads": ("int", _at_least_one),
-    },
-    "loop": {
-        "tick_hz": ("float", _tick_hz),
-        "planning_deadline_ms_p99": ("float", _upto(_positive, 1e5)),   # ms
-        "memory_budget_mb": ("float", _upto(_positive, 1e8)),           # MB
-        "reasoning_every_ticks": ("int", _upto(_at_least_one, 1_000_000)),
-        "reasoning_answer_s": ("float", _upto(_positive, 3600)),         # s
-        "safety_margin": ("float", _margin),
-    },
-    "projection": {
-        "compute_efficiency": ("efficiency_table", _efficiencies),
-        "bandwidth_efficiency": ("float", _fraction),
-        "int4_compute": ("str", _int4_compute),
-        "node_overhead_us": ("float", _upto(_non_negative, 1e6)),       # us
-    },
-}
-_OPTIONAL = {("runtime", "provider_options"), ("runtime", "backends"), ("runtime", "openvino")}
-
-
-def _type_name(v) -> str:
-    return {bool: "a bool", int: "an int", float: "a float", str: "a string",
-            list: "a list", dict: "a table"}.get(type(v), type(v).__name__)
-
-
-def _convert(kind: str, v):
-    """Return (value, None) or (None, problem) for one field of the given kind."""
-    if kind == "float":
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            return None, f"must be a number, got {_type_name(v)}"
-        if not math.isfinite(v):
-            return None, f"must be finite, got {v}"
-        return float(v), None
-    if kind == "int":
-        if isinstance(v, bool) or not isinstance(v, int):
-            return None, f"must be an integer, got {_type_name(v)}"
-        return v, None
-    if kind == "str":
-        return (v, None) if isinstance(v, str) else (None, f"must be a string, got {_type_name(v)}")
-    if kind == "bool":
-        return (v, None) if isinstance(v, bool) else (None, f"must be true or false, got {_type_name(v)}")
-    if kind == "str_list":
-        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
-            return None, "must be a list of strings"
-        return tuple(v), None
-    if kind == "efficiency_table":
-        if not isinstance(v, dict):
-            return None, f"must be a table {{{', '.join(f'{p} = …' for p in PRECISIONS)}}}"
-        missing = [p for p in PRECISIONS if p not in v]
-        unknown = [k for k in v if k not in PRECISIONS]
-        if missing or unknown:
-            return None, (f"needs exactly the keys {', '.join(PRECISIONS)}"
-                          + (f"; missing {', '.join(missing)}" if missing else "")
-                          + (f"; unknown {', '.join(unknown)}" if unknown else ""))
-        out = {}
-        for p in PRECISIONS:
-            x, problem = _convert("float", v[p])
-            if problem:
-                return None, f"{p} {problem}"
-            out[p] = x
-        return MappingProxyType(out), None
-    raise AssertionError(kind)
-
-
-def _provider_options(raw, providers, where: str) -> Mapping[str, Mapping[str, Any]]:
-    if not isinstance(raw, dict):
-        raise ProfileError(f"{where}: runtime.provider_options must be a table of tables")
-    out = {}
-    for ep, opts in raw.items():
-        if ep not in providers:
-            raise ProfileError(f"{where}: runtime.provider_options.{ep} names a provider "
-                               f"not in runtime.providers")
-        out[ep] = _scalar_table(opts, f"runtime.provider_options.{ep}", where)
-    return MappingProxyType(out)
-
-
-def _scalar_table(opts, key: str, where: str) -> Mapping[str, Any]:
-    """A table of a runtime's own settings: strings, finite numbers and bools only."""
-    if not isinstance(opts, dict):
-        raise ProfileError(f"{where}: {key} must be a table")
-    for k, x in opts.items():
-        if not isinstance(x, (str, int, float, bool)):
-            raise ProfileError(f"{where}: {key}.{k} must be a string, number or bool, "
-                               f"got {_type_name(x)}")
-        if isinstance(x, float) and not math.isfinite(x):
-            raise ProfileError(f"{where}: {key}.{k} must be finite, got {x}")
-    return MappingProxyType(dict(opts))
-
-
-def _backends(raw, where: str) -> tuple[str, ...]:
-    if (not isinstance(raw, list) or not raw or len(set(raw)) != len(raw)
-            or not all(isinstance(b, str) and b in BACKENDS for b in raw)):
-        raise ProfileError(f"{where}: runtime.backends must list, once each, some of "
-                           f"{', '.join(BACKENDS)}, got {str(raw)[:60]}")
-    return tuple(raw)
-
+# ---- reading: the declared types checked by edge.schema (msgspec), one line each ----
 
 def parse_profile(data: dict, name: str, where: str, path: str | None = None) -> Profile:
     """Validate a parsed TOML document and build the Profile.
@@ -343,55 +230,37 @@ def parse_profile(data: dict, name: str, where: str, path: str | None = None) ->
     version = data["version"]
     if isinstance(version, bool) or version != SCHEMA_VERSION:
         raise ProfileError(f"{where}: version must be {SCHEMA_VERSION}, got {version!r}")
-    unknown = [k for k in data if k != "version" and k not in _SCHEMA]
-    if unknown:
-        raise ProfileError(f"{where}: unknown table or key {unknown[0]!r} "
-                           f"(known: version, {', '.join(_SCHEMA)})")
-    values: dict[str, dict[str, Any]] = {}
-    for table, fields in _SCHEMA.items():
-        raw = data.get(table)
-        if raw is None:
-            raise ProfileError(f"{where}: missing table [{table}]")
-        if not isinstance(raw, dict):
-            raise ProfileError(f"{where}: {table} must be a table, got {_type_name(raw)}")
-        extra = [k for k in raw if k not in fields and (table, k) not in _OPTIONAL]
-        if extra:
-            raise ProfileError(f"{where}: unknown key {table}.{extra[0]} "
-                               f"(known: {', '.join(fields)})")
-        vals = {}
-        for key, (kind, check) in fields.items():
-            if key not in raw:
-                raise ProfileError(f"{where}: missing {table}.{key}")
-            v, problem = _convert(kind, raw[key])
-            if problem is None and check is not None:
-                problem = check(v)
-            if problem:
-                shown = f", got {raw[key]!r}" if kind in ("float", "int") and "got" not in problem else ""
-                raise ProfileError(f"{where}: {table}.{key} {problem}{shown}")
-            vals[key] = v
-        values[table] = vals
+    unknown = [k for k in data if k != "version" and k not in _TABLES]
+    missing = [k for k in _TABLES if k not in data]
+    if unknown or missing:
+        raise ProfileError(f"{where}: unknown table or key {unknown[0]!r} (known: version, "
+                           f"{', '.join(_TABLES)})" if unknown else
+                           f"{where}: missing table [{missing[0]}]")
+    try:
+        doc = convert(data, _Document)
+    except SchemaError as e:
+        raise ProfileError(f"{where}: {e}") from None
+    dev, rt, lp = doc.device, doc.runtime, doc.loop
+    period_ms, problem = 1000.0 / lp.tick_hz, None
+    if lp.planning_deadline_ms_p99 > period_ms:
+        problem = (f"loop.planning_deadline_ms_p99 {lp.planning_deadline_ms_p99:g} exceeds the "
+                   f"tick period {period_ms:g} ms (1000 / tick_hz)")
+    elif lp.memory_budget_mb > dev.memory_gb * 1024:
+        problem = (f"loop.memory_budget_mb {lp.memory_budget_mb:g} exceeds device.memory_gb "
+                   f"{dev.memory_gb:g} GB")
+    elif rt.intra_op_threads > dev.cpu_cores:
+        problem = (f"runtime.intra_op_threads {rt.intra_op_threads} exceeds device.cpu_cores "
+                   f"{dev.cpu_cores}")
+    elif dev.dla_int8_tops >= dev.int8_tops:
+        problem = "device.dla_int8_tops must be below device.int8_tops (it is the DLA share of it)"
+    if problem:
+        raise ProfileError(f"{where}: {problem}")
+    return Profile(name=name, path=path or where, version=version, device=dev, runtime=rt,
+                   loop=lp, projection=doc.projection)
 
-    dev, rt, lp = values["device"], values["runtime"], values["loop"]
-    rt["provider_options"] = _provider_options(
-        data["runtime"].get("provider_options", {}), rt["providers"], where)
-    rt["backends"] = _backends(data["runtime"].get("backends", [ONNXRUNTIME]), where)
-    rt["openvino"] = _scalar_table(data["runtime"].get("openvino", {}), "runtime.openvino", where)
-    period_ms = 1000.0 / lp["tick_hz"]
-    if lp["planning_deadline_ms_p99"] > period_ms:
-        raise ProfileError(f"{where}: loop.planning_deadline_ms_p99 {lp['planning_deadline_ms_p99']:g} "
-                           f"exceeds the tick period {period_ms:g} ms (1000 / tick_hz)")
-    if lp["memory_budget_mb"] > dev["memory_gb"] * 1024:
-        raise ProfileError(f"{where}: loop.memory_budget_mb {lp['memory_budget_mb']:g} exceeds "
-                           f"device.memory_gb {dev['memory_gb']:g} GB")
-    if rt["intra_op_threads"] > dev["cpu_cores"]:
-        raise ProfileError(f"{where}: runtime.intra_op_threads {rt['intra_op_threads']} exceeds "
-                           f"device.cpu_cores {dev['cpu_cores']}")
-    if dev["dla_int8_tops"] >= dev["int8_tops"]:
-        raise ProfileError(f"{where}: device.dla_int8_tops must be below device.int8_tops "
-                           f"(it is the DLA share of it)")
-    return Profile(name=name, path=path or where, version=version,
-                   device=Device(**dev), runtime=RuntimeSettings(**rt),
-                   loop=LoopSettings(**lp), projection=Projection(**values["projection"]))
+
+_TABLES = {"device": Device, "runtime": RuntimeSettings, "loop": LoopSettings,
+           "projection": Projection}
 
 
 def _is_path(name_or_path: str) -> bool:

@@ -52,7 +52,7 @@ def _profile_doc(**runtime) -> dict:
     ({"backends": ["tensorflow"]}, "runtime.backends must list"),
     ({"backends": ["openvino", "openvino"]}, "runtime.backends must list"),
     ({"backends": []}, "runtime.backends must list"),
-    ({"backends": "openvino"}, "runtime.backends must list"),
+    ({"backends": "openvino"}, "runtime.backends must be a list, got a string"),
     ({"openvino": {"INFERENCE_NUM_THREADS": float("inf")}}, "runtime.openvino.INFERENCE_NUM_THREADS must be finite"),
     ({"openvino": {"X": [1]}}, "runtime.openvino.X must be a string, number or bool"),
     ({"openvino": 3}, "runtime.openvino must be a table"),

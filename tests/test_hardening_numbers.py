@@ -60,8 +60,8 @@ def _edit(text: str, key: str, value: str) -> str:
 
 
 @pytest.mark.parametrize("key, value, words", [
-    ("tick_hz", "1e-300", "loop.tick_hz must be in [0.01, 1000] Hz"),
-    ("tick_hz", "1e300", "loop.tick_hz must be in [0.01, 1000] Hz"),
+    ("tick_hz", "1e-300", "loop.tick_hz must be in [0.01, 1000], got"),
+    ("tick_hz", "1e300", "loop.tick_hz must be in [0.01, 1000], got"),
     ("tick_hz", "nan", "loop.tick_hz must be finite"),
     ("memory_gb", "1e308", "device.memory_gb must be at most"),
     ("bandwidth_gbs", "inf", "device.bandwidth_gbs must be finite"),

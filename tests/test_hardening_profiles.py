@@ -48,7 +48,7 @@ ROWS = {
     "a wrong type":
         (lambda t: _edit(t, "tick_hz", '"fast"'), ["loop.tick_hz must be a number, got a string"]),
     "an out-of-range value":
-        (lambda t: _edit(t, "tick_hz", "0"), ["loop.tick_hz must be > 0"]),
+        (lambda t: _edit(t, "tick_hz", "0"), ["loop.tick_hz must be in [0.01, 1000], got 0"]),
     "an unknown key":
         (lambda t: t.replace("[loop]\n", "[loop]\ntick_rate = 10\n"), ["unknown key loop.tick_rate"]),
     "a deadline longer than the tick period":

@@ -72,7 +72,7 @@ def test_malformed_toml_names_file_line_and_column(tmp_path):
     ("cpu_cores = 12", "cpu_cores = 12.5", "device.cpu_cores must be an integer"),
     ("tegra = true", "tegra = 1", "device.tegra must be true or false"),
     ("memory_gb = 64.0", "memory_gb = -1.0", "device.memory_gb must be > 0, got -1.0"),
-    ("tick_hz = 10.0", "tick_hz = 0", "loop.tick_hz must be > 0"),
+    ("tick_hz = 10.0", "tick_hz = 0", "loop.tick_hz must be in [0.01, 1000], got 0"),
     ("planning_deadline_ms_p99 = 50.0", "planning_deadline_ms_p99 = 100.5",
      "exceeds the tick period 100 ms"),
     ("memory_budget_mb = 8192", "memory_budget_mb = 70000", "exceeds device.memory_gb 64"),
