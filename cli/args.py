@@ -14,10 +14,6 @@ MAX_BATCH = 1024
 MAX_ANSWERS = 10_000
 
 
-class UsageError(ValueError):
-    """An argument refused before any work (one line; exit 2)."""
-
-
 class OneLineParser(argparse.ArgumentParser):
     """argparse, but a usage error is one line on stderr (exit 2), not usage + message."""
 

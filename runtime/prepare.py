@@ -11,6 +11,15 @@ class SetupError(ValueError):
     """Profile, bundle, tokenizer or source that cannot be used (one line)."""
 
 
+@dataclass(frozen=True)
+class DeviceRequest:
+    """What `run` and `profile` both take (cli.args.add_device)."""
+    profile: str                      # a shipped name, a .toml path, or auto
+    bundle: str | None = None         # None: the default bundle
+    source: str = "synthetic"         # synthetic | synthetic:SEED | replay:DIR
+    reasoning: bool = True            # False: plan only
+
+
 @dataclass
 class Prepared:
     profile: object

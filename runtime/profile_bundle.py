@@ -14,16 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from runtime.prepare import SetupError
+from runtime.prepare import DeviceRequest, SetupError
 from runtime.stats import MAX_PROFILED_TICKS
 
 
 @dataclass(frozen=True)
-class ProfileRequest:
-    profile: str                      # a shipped name, a .toml path, or auto
-    bundle: str | None = None         # None: the default bundle
-    source: str = "synthetic"
-    reasoning: bool = True
+class ProfileRequest(DeviceRequest):
     ticks: int = 60                   # measured after the warm-up ticks
     warmup_ticks: int = 3
     allowance_reference: float | None = None   # GFLOP/s of a quiet host of the class

@@ -14,15 +14,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from runtime.console import JsonLog, Out, SignalStop, StatusLine
-from runtime.prepare import SetupError
+from runtime.prepare import DeviceRequest, SetupError
 
 
 @dataclass(frozen=True)
-class RunRequest:
-    profile: str                      # a shipped name, a .toml path, or auto
-    bundle: str | None = None         # None: the default bundle
-    source: str = "synthetic"
-    reasoning: bool = True
+class RunRequest(DeviceRequest):
     ticks: int | None = None
     seconds: float | None = None
     log: str | None = None            # one JSON line per tick

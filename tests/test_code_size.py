@@ -35,8 +35,7 @@ def test_the_check_sees_a_long_function(tmp_path):
 
 def test_commands_define_no_classes_but_argument_types():
     """Issue "a house a newcomer can live in": the commands parse, call the library and
-    print; classes live below them. Only cli/args.py holds classes: the parser and the
-    usage errors it raises."""
+    print; classes live below them. Only cli/args.py holds a class: the one-line parser."""
     found = [f"{p.relative_to(ROOT)}:{n.name}" for p in sorted((ROOT / "cli").glob("*.py"))
              if p.name != "args.py"
              for n in ast.walk(ast.parse(p.read_text())) if isinstance(n, ast.ClassDef)]

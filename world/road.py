@@ -6,7 +6,6 @@ LMDrive's measurements) is x = u, y = -v, theta = -psi.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,21 +120,8 @@ class Light:
         return "red" if phase < YELLOW_S + self.red_s else "green"
 
 
-def light_ahead(lights: list[Light], s: float, horizon: float = 60.0) -> Light | None:
-    """The first light whose stop line is ahead of arc length s within horizon m."""
-    best = None
-    for lt in lights:
-        if s < lt.s <= s + horizon and (best is None or lt.s < best.s):
-            best = lt
-    return best
-
-
 def curvature_sign(kappa: float) -> str:
     """'straight' | 'left' | 'right' of a curvature (1/m), as the teacher says it."""
     if abs(kappa) < 1 / 400:
         return "straight"
     return "left" if kappa > 0 else "right"
-
-
-def heading_wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
