@@ -178,10 +178,11 @@ def standard_ops_only(model: onnx.ModelProto) -> str | None:
 
 
 def openvino_candidate(name: str, precision: str, fp32_path: Path, dst: Path,
-                       blocks=None) -> Candidate | None:
+                       blocks=None, bf16: bool = True) -> Candidate | None:
     """The stage's OpenVINO graph at dst from its fp32 export, or None (no such graph).
     blocks: () -> (source, {weight name: Q4_1 blocks}) of the backbone checkpoint (an int4
-    backbone's graph needs them)."""
+    backbone's graph needs them). bf16: the encoder computes at bf16 where the CPU can
+    (False: at f32, as on a CPU without BF16)."""
     from quantize.export import save_model
     from quantize.fold import fold_batchnorm
     from runtime.ov_backend import bf16_supported
@@ -190,8 +191,8 @@ def openvino_candidate(name: str, precision: str, fp32_path: Path, dst: Path,
         folded = fold_batchnorm(model)
         # bf16 only where the CPU computes it and no float value becomes an index (the
         # pillar cells come in as integers since the bf16 scatter broke: issue 20).
-        unsafe = float_index_path(model) if bf16_supported() else None
-        compute = "bf16" if bf16_supported() and unsafe is None else "f32"
+        unsafe = float_index_path(model) if bf16 and bf16_supported() else None
+        compute = "bf16" if bf16 and bf16_supported() and unsafe is None else "f32"
         settings = {"method": "fp32 graph, BatchNorm folded, OpenVINO CPU plugin",
                     "batchnorm_folded": folded, "inference_precision": compute}
         if unsafe:
@@ -412,8 +413,16 @@ def _try_openvino(opts, cfg, name: str, s: StageSet, ort: Candidate, dst: Path, 
             raise TargetError(f"no OpenVINO graph for {name} at {prec}")
         return None
     err = _accuracy(spec, [ort, ov], feeds, torch_out, os.cpu_count() or 1)
-    record["error_vs_pytorch"][name] = err
     why = accurate_enough(err, torch_out)
+    if why and ov.settings["inference_precision"] == "bf16":
+        # bf16 rounds the encoder's inputs (the LiDAR points' coordinates among them): on
+        # the AVX-512 BF16 EPYC it came 0.59 off PyTorch against onnxruntime int8's 0.23
+        record.setdefault("bf16_refused", {})[name] = why
+        steps.status(f"{name}: OpenVINO at bf16 {why}; trying f32")
+        ov = openvino_candidate(name, prec, s.fp32[name], dst, blocks, bf16=False)
+        err = _accuracy(spec, [ort, ov], feeds, torch_out, os.cpu_count() or 1)
+        why = accurate_enough(err, torch_out)
+    record["error_vs_pytorch"][name] = err
     if why:
         raise TargetError(why)
     if name in opts.backends:

@@ -63,3 +63,33 @@ def test_an_openvino_graph_that_computes_garbage_is_not_shipped():
     why = accurate_enough({"onnxruntime": 0.01, "openvino": 3.0}, torch_out)
     assert why and "off PyTorch's by 3" in why
     assert accurate_enough({"onnxruntime": 0.01, "openvino": float("nan")}, torch_out)
+
+
+def test_an_encoder_too_far_off_at_bf16_is_rebuilt_at_f32(tmp_path, monkeypatch):
+    """On a BF16 CPU the encoder's OpenVINO candidate computes at bf16; where that is off
+    PyTorch by more than the rule allows (0.59 against onnxruntime's 0.23 on the AVX-512
+    BF16 EPYC), quantize builds it again at f32 instead of dropping OpenVINO, and the
+    target record says why bf16 was refused. Here the CPU's BF16 and the first accuracy
+    are simulated, so the test runs on every host."""
+    from cli.main import main
+    from quantize import target
+    from runtime import ov_backend
+    monkeypatch.setattr(ov_backend, "bf16_supported", lambda: True)
+    real, calls = target._accuracy, []
+
+    def first_bf16_off(spec, cands, *a):
+        err = real(spec, cands, *a)
+        calls.append(cands[1].settings["inference_precision"])
+        return dict(err, openvino=99.0) if len(calls) == 1 else err
+    monkeypatch.setattr(target, "_accuracy", first_bf16_off)
+    out = tmp_path / "tiny"
+    rc = main(["quantize", "--preset", "tiny", "--target", "x86-cpu", "--out", str(out),
+               "--backend", "encoder=openvino", "--eval-instructions", "1",
+               "--eval-frames", "2", "--calib-frames", "2"])
+    assert rc == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert calls[:2] == ["bf16", "f32"]
+    assert "off PyTorch's by 99" in m["target"]["bf16_refused"]["encoder"]
+    enc = m["stages"]["encoder"]
+    assert enc["backend"] == "openvino" and enc["quantization"]["inference_precision"] == "f32"
+    assert "encoder" not in m["target"]["fallbacks"]
