@@ -38,7 +38,7 @@ _GOT = {"str": "a string", "int": "an int", "float": "a float", "bool": "a bool"
 def convert(data, cls, words: dict = TOML_WORDS, required: bool = False, prefix: str = ""):
     """data (parsed JSON or TOML) as a cls instance, or SchemaError. required: every
     dataclass field must be given, defaults or not. prefix: put before every key."""
-    problem = _keys(data, cls, prefix, required) or _non_finite(data, prefix.rstrip("."))
+    problem = _bad_value(data, prefix.rstrip(".")) or _keys(data, cls, prefix, required)
     if problem:
         raise SchemaError(problem)
     try:
@@ -75,16 +75,29 @@ def _dataclass_in(hint):
     return next((a for a in typing.get_args(hint) if is_dataclass(a)), None)
 
 
-def _non_finite(x, key: str) -> str | None:
-    """The first NaN or infinity anywhere in the document (TOML has both)."""
+def _bad_value(x, key: str) -> str | None:
+    """The first NaN or infinity (TOML has both) or text that is not Unicode (JSON's lone
+    surrogates: msgspec raises UnicodeEncodeError on them) anywhere in the document."""
     if isinstance(x, float) and not math.isfinite(x):
         return f"{key} must be finite, got {x}"
+    if isinstance(x, str) and not _unicode(x):
+        return f"{key or 'a key'} is not valid Unicode text"
     items = x.items() if isinstance(x, dict) else enumerate(x) if isinstance(x, list) else ()
     for k, v in items:
-        why = _non_finite(v, f"{key}.{k}" if key else str(k))
+        if not _unicode(str(k)):
+            return f"a key in {key or 'the document'} is not valid Unicode text"
+        why = _bad_value(v, f"{key}.{k}" if key else str(k))
         if why:
             return why
     return None
+
+
+def _unicode(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def _one_line(msg: str, data, cls, words: dict, prefix: str) -> str:

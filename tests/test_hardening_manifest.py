@@ -151,6 +151,9 @@ ROWS = {
     "an unknown model field": (_set(lambda m: m["model"]["history"].update(strid=4)),
                                ["unknown key model.history.strid"], ALL),
     "model a list": (_set(lambda m: m.update(model=[1])), ["model must be an object"], ALL),
+    "a lone surrogate in a value and in a key (found by the fuzz test)": (
+        _set(lambda m: m["model"]["qformer"].update({"ffn_dim": "\ud800", "\udc00": 1})),
+        ["model.qformer.ffn_dim is not valid Unicode text"], ALL),
     "rope_scaling a list": (_set(lambda m: m["model"]["backbone"].update(rope_scaling=[1])),
                             ["model.backbone.rope_scaling must be an object"], ALL),
     "vocab_size huge": (_set(lambda m: m["model"]["backbone"].update(vocab_size=10**12)),
