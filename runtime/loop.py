@@ -39,7 +39,8 @@ from edge.sensors import Frame, Preprocessor
 from runtime.actuation import Actuation
 from runtime.driver import Planner, PlanResult, Reasoner
 from runtime.intake import FIRST_FRAME_WAIT_S, FrameIntake
-from runtime.memory import MemoryNeed, RssTracker, check_budget, estimate_need, rss_mb
+from runtime.memory import (MemoryNeed, RssTracker, check_budget, estimate_need,
+                            release_free_heap, rss_mb)
 from runtime.reasoning_slot import ReasoningSlot
 from runtime.records import STAGE, SlotResult, StartReport, TickRecord, joined
 from runtime.scheduler import PLAN, STEP_KINDS, CostModel, frame_wait_until, plan_costs
@@ -185,6 +186,7 @@ class Loop:
         first_frame = self.intake.prime(
             lambda f: self.planner.preprocess(f, np.random.default_rng(0)))  # planner's rng untouched
         warm_s = self.clock() - t0
+        release_free_heap()                        # what loading and warm-up freed
         after = self.memory.start()
         if check_memory:
             check_budget(after, self.budget_mb, need)

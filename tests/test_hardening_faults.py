@@ -250,3 +250,22 @@ def _soak(soak_bundle):
     assert s.answers >= SOAK_TICKS // 5 - 1 and s.tokens > 0
     growth = max(rss[SOAK_WARMUP:]) - rss[SOAK_WARMUP]
     assert growth <= 1.0, f"resident set grew {growth:.2f} MB after warm-up"
+
+
+def test_the_heap_freed_by_loading_goes_back_to_the_os():
+    """runtime.memory.release_free_heap (Loop.start calls it after the warm-up): on glibc,
+    small chunks freed in bulk stop being resident; elsewhere it says it did nothing."""
+    import platform
+    from runtime.memory import release_free_heap, rss_mb
+    if platform.libc_ver()[0] != "glibc":
+        assert release_free_heap() is False                  # no glibc: a no-op, no error
+        return
+    release_free_heap()
+    base = rss_mb()
+    junk = [bytes(4000) for _ in range(60_000)]              # ~230 MB of malloc chunks
+    keep = junk[::64]                                        # pinned: the heap cannot shrink
+    del junk
+    held = rss_mb() - base                                   # glibc keeps the freed ones
+    assert release_free_heap() is True
+    assert rss_mb() - base < 0.25 * held, (held, rss_mb() - base)   # most handed back
+    del keep
