@@ -97,19 +97,20 @@ def _measure(req: ProfileRequest, p, costs, log, held) -> ProfileResult:
     failed: list[str] = []              # output failures: reported after the table
     try:
         trace = _open_trace(req, loop)
-        log(f"warming up {p.bundle_dir} ...")
         try:
-            start = loop.start(check_memory=False)
-        except MemoryBudgetError as e:  # a budget missed in the ticks is a failed target
-            raise SetupError(str(e)) from None
-        total = req.warmup_ticks + req.ticks
-        log(f"profiling {total} ticks at {p.profile.loop.tick_hz:g} Hz "
-            f"({req.warmup_ticks} warm-up ticks left out) ...")
-        try:
-            loop.run(ticks=total)
-        except KeyboardInterrupt:
-            log("interrupted: reporting the ticks measured so far")
-        finally:
+            log(f"warming up {p.bundle_dir} ...")
+            try:
+                start = loop.start(check_memory=False)
+            except MemoryBudgetError as e:  # a budget missed in the ticks is a failed target
+                raise SetupError(str(e)) from None
+            total = req.warmup_ticks + req.ticks
+            log(f"profiling {total} ticks at {p.profile.loop.tick_hz:g} Hz "
+                f"({req.warmup_ticks} warm-up ticks left out) ...")
+            try:
+                loop.run(ticks=total)
+            except KeyboardInterrupt:
+                log("interrupted: reporting the ticks measured so far")
+        finally:                        # the trace is closed however the ticks ended
             _close_trace(req, trace, failed)
     finally:
         loop.close()
