@@ -20,9 +20,9 @@ import numpy as np
 import onnx
 
 from edge.config import ModelConfig
-from edge.paths import folder_problem
 from edge.contract import (EMBEDDINGS, FORMAT, GOLDEN, MANIFEST, STAGES, TOKENIZER, VERSION,
                            StageSpec, TensorSpec, io_mismatch, sha256_file, stage_specs)
+from edge.paths import folder_problem
 
 EXTERNAL_MIN_BYTES = 1024     # initializers at least this big go to <stage>.onnx.data
 

@@ -407,21 +407,20 @@ def _try_openvino(opts, cfg, name: str, s: StageSet, ort: Candidate, dst: Path, 
     from edge.contract import stage_specs
     spec = stage_specs(cfg)[name]
     prec, feeds, torch_out = s.precisions[name], s.feeds[name], s.torch_outs[name]
-    ov = openvino_candidate(name, prec, s.fp32[name], dst, blocks)
-    if ov is None:
-        if name in opts.backends:
-            raise TargetError(f"no OpenVINO graph for {name} at {prec}")
-        return None
-    err = _accuracy(spec, [ort, ov], feeds, torch_out, os.cpu_count() or 1)
-    why = accurate_enough(err, torch_out)
-    if why and ov.settings["inference_precision"] == "bf16":
+    for bf16 in (True, False):
+        ov = openvino_candidate(name, prec, s.fp32[name], dst, blocks, bf16=bf16)
+        if ov is None:
+            if name in opts.backends:
+                raise TargetError(f"no OpenVINO graph for {name} at {prec}")
+            return None
+        err = _accuracy(spec, [ort, ov], feeds, torch_out, os.cpu_count() or 1)
+        why = accurate_enough(err, torch_out)
+        if not why or ov.settings["inference_precision"] != "bf16":
+            break
         # bf16 rounds the encoder's inputs (the LiDAR points' coordinates among them): on
         # the AVX-512 BF16 EPYC it came 0.59 off PyTorch against onnxruntime int8's 0.23
         record.setdefault("bf16_refused", {})[name] = why
         steps.status(f"{name}: OpenVINO at bf16 {why}; trying f32")
-        ov = openvino_candidate(name, prec, s.fp32[name], dst, blocks, bf16=False)
-        err = _accuracy(spec, [ort, ov], feeds, torch_out, os.cpu_count() or 1)
-        why = accurate_enough(err, torch_out)
     record["error_vs_pytorch"][name] = err
     if why:
         raise TargetError(why)
@@ -432,8 +431,8 @@ def _try_openvino(opts, cfg, name: str, s: StageSet, ort: Candidate, dst: Path, 
     record["measured_ms"][name], record["resident_mb"][name] = ms, mb
     choice = pick(ms, mb)
     steps.status(f"{name}: onnxruntime {ms[ONNXRUNTIME]:.1f} ms {mb[ONNXRUNTIME]:.0f} MB, "
-           f"OpenVINO {ms[OPENVINO]:.1f} ms {mb[OPENVINO]:.0f} MB "
-           f"({ov.settings['inference_precision']}) -> {choice}")
+                 f"OpenVINO {ms[OPENVINO]:.1f} ms {mb[OPENVINO]:.0f} MB "
+                 f"({ov.settings['inference_precision']}) -> {choice}")
     return ov if choice == OPENVINO else None
 
 

@@ -278,8 +278,9 @@ class Loop:
         self.summary.rss_growth_mb = self.memory.growth_mb
         self.summary.wall_s = self.clock() - self._t0
         self.observers.notify(rec)
-        self.summary.observer_faults = self.observers.faults
-        self.summary.observer_errors = dict(self.observers.errors)
+        if self.observers.faults != self.summary.observer_faults:   # rare: no copy a tick
+            self.summary.observer_faults = self.observers.faults
+            self.summary.observer_errors = dict(self.observers.errors)
 
     def close(self) -> None:
         """Let the frame reader go (with frame_feed); the loop takes no more frames."""
