@@ -21,7 +21,7 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
-from quantize.fuse import _Graph
+from quantize.fuse import _Graph, set_nodes
 
 
 def _bn_params(g: _Graph, bn) -> tuple[np.ndarray, np.ndarray] | None:
@@ -74,10 +74,7 @@ def fold_batchnorm(model: onnx.ModelProto) -> int:
         for conv, bn, *_ in group:
             conv.output[0] = bn.output[0]           # the Conv now writes what the BN wrote
             drop.add(id(bn))
-    kept = [n for n in graph.node if id(n) not in drop]
-    del graph.node[:]
-    graph.node.extend(kept)
-    _drop_unused_initializers(graph)
+    set_nodes(graph, [n for n in graph.node if id(n) not in drop])
     return len(drop)
 
 
@@ -97,10 +94,3 @@ def _fold_into(graph, init, wname: str, bias_name: str, convs, a, b) -> None:
         while len(conv.input) < 3:
             conv.input.append("")
         conv.input[2] = bias_name
-
-
-def _drop_unused_initializers(graph: onnx.GraphProto) -> None:
-    used = {i for n in graph.node for i in n.input} | {o.name for o in graph.output}
-    keep = [t for t in graph.initializer if t.name in used]
-    del graph.initializer[:]
-    graph.initializer.extend(keep)

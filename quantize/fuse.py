@@ -56,11 +56,20 @@ class _Graph:
         return c[0] if len(c) == 1 and c[0].op_type == op else None
 
 
+def set_nodes(graph: onnx.GraphProto, nodes, drop=None) -> None:
+    """Make `nodes` the graph's node list, then remove the initializers that no node or
+    graph output reads (only those named in `drop`, when given)."""
+    del graph.node[:]
+    graph.node.extend(nodes)
+    used = {i for n in graph.node for i in n.input} | {o.name for o in graph.output}
+    keep = [t for t in graph.initializer
+            if t.name in used or drop is not None and t.name not in drop]
+    del graph.initializer[:]
+    graph.initializer.extend(keep)
+
+
 def _perm(node) -> list[int] | None:
-    for a in node.attribute:
-        if a.name == "perm":
-            return list(a.ints)
-    return None
+    return next((list(a.ints) for a in node.attribute if a.name == "perm"), None)
 
 
 def _scale(g: _Graph, mul) -> float | None:
@@ -126,12 +135,7 @@ def fuse_attention(model: onnx.ModelProto) -> int:
         if live & set(n.output):
             kept.append(n)
             live |= set(n.input)
-    del model.graph.node[:]
-    model.graph.node.extend(reversed(kept))
-    used = {i for n in kept for i in n.input}
-    keep = [t for t in model.graph.initializer if t.name in used]
-    del model.graph.initializer[:]
-    model.graph.initializer.extend(keep)
+    set_nodes(model.graph, reversed(kept))
     produced = {o for n in kept for o in n.output}
     fused_out = {o for o, _ in outs}
     info = [v for v in model.graph.value_info if v.name in produced and v.name not in fused_out]

@@ -31,6 +31,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 from edge.weights.gguf_llama import BLOCK_NAMES, unpermute_qk
+from quantize.fuse import set_nodes
 
 # The residual matrices' names end so; later passes leave them alone (quantize.precision):
 # re-quantizing them would undo the exactness.
@@ -187,7 +188,12 @@ def apply_native_q4(model: onnx.ModelProto, blocks: dict[str, Q41],
         done.append(w)
     if done and not any(o.domain == "com.microsoft" for o in model.opset_import):
         model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
-    _finish(model, nodes, drop, shapes)
+    if shapes:                  # the block sums' shared constants, one per K size
+        g.initializer.append(numpy_helper.from_array(np.array([-1], np.int64),
+                                                     "native_q4_last_axis"))
+        g.initializer.extend(numpy_helper.from_array(np.array([0, 0, k // QK, QK], np.int64),
+                                                     f"native_q4_blocks_{k}") for k in shapes)
+    set_nodes(g, nodes, drop)
     return model, done, differ
 
 
@@ -232,8 +238,7 @@ def apply_native_q4_decompress(model: onnx.ModelProto, blocks: dict[str, Q41]
                 helper.make_node("Reshape", [f"{w}_s", f"{w}_shape"], [w], name=f"{w}_reshape")]
             done.append(w)
         nodes.append(node)
-    del g.node[:]
-    g.node.extend(nodes)
+    set_nodes(g, nodes, drop=())
     return model, done, differ, worst
 
 
@@ -241,23 +246,6 @@ def _equal(init, b: Q41) -> bool:
     """The graph's fp32 initializer [K, N] is the blocks' dequantized weight, bit for bit."""
     wt = numpy_helper.to_array(init)
     return wt.shape == b.q.shape[::-1] and np.array_equal(wt, b.dequantize().T)
-
-
-def _finish(model: onnx.ModelProto, nodes: list, drop: set, shapes: set) -> None:
-    """The new node list, the shared constants (block sums over the K sizes in `shapes`),
-    and the replaced weights dropped."""
-    g = model.graph
-    if shapes:
-        g.initializer.append(numpy_helper.from_array(np.array([-1], np.int64),
-                                                     "native_q4_last_axis"))
-        g.initializer.extend(numpy_helper.from_array(np.array([0, 0, k // QK, QK], np.int64),
-                                                     f"native_q4_blocks_{k}") for k in shapes)
-    del g.node[:]
-    g.node.extend(nodes)
-    used = {i for nd in g.node for i in nd.input}
-    keep = [t for t in g.initializer if t.name not in drop or t.name in used]
-    del g.initializer[:]
-    g.initializer.extend(keep)
 
 
 @functools.lru_cache(maxsize=1)

@@ -40,6 +40,7 @@ import onnx
 
 from edge.contract import STAGES, Precision
 from quantize.export import quiet_logs, save_model
+from quantize.fuse import set_nodes
 
 PRECISIONS = tuple(Precision)
 FP32, INT8, INT4 = Precision.FP32, Precision.INT8, Precision.INT4
@@ -347,12 +348,7 @@ def permute_matmul_k(model: onnx.ModelProto, skip: set[str], seed: int = 0) -> o
         dropped.add(b.name)
         n.input[0], n.input[1] = out, f"{b.name}_kperm"
         nodes.append(n)
-    del model.graph.node[:]
-    model.graph.node.extend(nodes)
-    used = {i for n in model.graph.node for i in n.input}
-    keep = [t for t in model.graph.initializer if t.name not in dropped or t.name in used]
-    del model.graph.initializer[:]
-    model.graph.initializer.extend(keep)
+    set_nodes(model.graph, nodes, dropped)
     return model
 
 

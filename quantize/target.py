@@ -35,6 +35,7 @@ from onnx import helper, numpy_helper
 
 from edge.contract import Precision, StageSpec
 from edge.targets import ONNXRUNTIME, OPENVINO, TARGETS
+from quantize.fuse import set_nodes
 from quantize.stage_set import StageSet
 
 MARGIN = 0.10                   # OpenVINO must be >= 10% faster (median) to be chosen,
@@ -110,8 +111,7 @@ def weight_only_int8(model: onnx.ModelProto, group: int = GROUP) -> int:
                                       else w.shape[0])
                 count += 1
         nodes.append(node)
-    del g.node[:]
-    g.node.extend(nodes)
+    set_nodes(g, nodes, drop=())
     return count
 
 
