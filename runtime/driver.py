@@ -126,8 +126,7 @@ class Planner:
         current instruction stays known, so a change on the next frame is still seen."""
         self.history.reset()
         self.cache.reset(0, zero=zero)
-        self._prefix = None
-        self._broken = None
+        self._prefix = self._broken = None
 
     def plan_tick(self, frame: Frame) -> PlanResult:
         """Plan for one (valid) frame: the waypoints and P(end) of the newest frame."""
@@ -259,10 +258,7 @@ class Reasoner:
         self.limit = self.max_new            # tokens this answer may have (<= max_new)
         self.pick = -1                       # the last step's greedy choice (after the penalty)
         self.phase = ReasonPhase.IDLE
-        self.started_tick = -1
-        self.started_s = 0.0
-        self.compute_s = 0.0
-        self.why = ""
+        self.started_tick, self.compute_s, self.why = -1, 0.0, ""
 
     @property
     def buffer_bytes(self) -> int:
@@ -280,7 +276,7 @@ class Reasoner:
     def start(self, planner: Planner, tick: int, now_s: float, why: str) -> None:
         """Snapshot the context of the tick just planned; the answer starts with a prefill."""
         self._begin(planner.context_rows(self._context), self.max_new)
-        self.started_tick, self.started_s, self.why = tick, now_s, why
+        self.started_tick, self.why = tick, why
 
     def start_rows(self, rows: np.ndarray, max_tokens: int | None = None) -> None:
         """Start an answer from given context rows [C, D] (what Planner.context_rows wrote
@@ -288,7 +284,7 @@ class Reasoner:
         c = rows.shape[0]
         self._context[:c] = rows
         self._begin(c, self.max_new if max_tokens is None else min(max_tokens, self.max_new))
-        self.started_tick, self.started_s, self.why = -1, 0.0, ""
+        self.started_tick, self.why = -1, ""
 
     def _begin(self, c: int, limit: int) -> None:
         self._context[c] = self.embeddings[self.tok.bos_id]

@@ -29,7 +29,6 @@ from runtime.bundle import (NPZ_ERRORS, Bundle, BundleError, NpzReader, StageEnt
                             check_session_io, onnx_external_locations_in)
 
 METHODS = ("encode", "backbone", "plan", "reason_step")      # interface, in tick order
-METHOD_STAGE = dict(zip(METHODS, STAGES))                    # method -> bundle stage
 PROVIDER_ALIASES = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider",
                     "tensorrt": "TensorrtExecutionProvider", "trt": "TensorrtExecutionProvider",
                     "coreml": "CoreMLExecutionProvider", "openvino": "OpenVINOExecutionProvider"}
@@ -166,9 +165,8 @@ def open_session(ort, path: Path, so, **kw):
 def session_options(ort, intra_threads: int | None = None, inter_threads: int = 1,
                     fixed_shapes: bool = True):
     """The one SessionOptions recipe: every session we open (the loop's stages, the
-    quantizer's parity and timing runs, the report, training features) gets it. Graph
-    optimisation ALL, sequential, the CPU arena on; memory patterns only for fixed-shape
-    stages (they pay off only there); threads as given (None: onnxruntime's default)."""
+    quantizer's parity and timing runs, the report, training features) gets it; memory
+    patterns pay off only for fixed shapes, threads None are onnxruntime's default."""
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -245,11 +243,10 @@ class BundleStages:
     with the command that builds the right bundle (stage_backends).
 
     onnxruntime: the profile's providers, in its order, those this build lacks left out
-    (listed in `unavailable` and `notes`); graph optimisation ALL; memory patterns for
-    the fixed-shape stages only; the CPU arena on, so after a warm-up at the largest
-    shapes steady-state ticks allocate nothing big. OpenVINO: runtime.ov_backend, with
-    the profile's runtime.openvino settings. Threads: the profile's, capped at this host's
-    cores (oversubscribing a small host only adds contention).
+    (listed in `unavailable` and `notes`), options from session_options (the CPU arena on,
+    so after a warm-up at the largest shapes steady-state ticks allocate nothing big).
+    OpenVINO: runtime.ov_backend, with the profile's runtime.openvino settings. Threads:
+    the profile's, capped at this host's cores (oversubscribing only adds contention).
     """
 
     def __init__(self, bundle: Bundle, profile, host_cores: int | None = None,
@@ -305,8 +302,7 @@ class BundleStages:
     def _open(self, ort, entries) -> None:
         """A session (onnxruntime, its I/O checked) or a compiled model (OpenVINO), and
         its bound buffers, for each stage entry."""
-        self.sessions = {}
-        self._bound = {}
+        self.sessions, self._bound = {}, {}
         self.openvino_precision: dict[str, str] = {}    # OpenVINO stage -> compute precision
         max_t = {"encoder": 0, "backbone": MAX_BACKBONE_T, "plan_heads": 0,
                  "reason": max_reason_t(self.cfg)}
@@ -343,16 +339,15 @@ class BundleStages:
         except BundleError:
             raise
         except Exception as e:       # onnxruntime raises its own Fail / InvalidGraph types
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise BundleError(f"{entry.path}: onnxruntime cannot load it ({first})") from None
+            raise BundleError(f"{entry.path}: onnxruntime cannot load it "
+                              f"({_first_line(e)})") from None
 
     def run_outputs(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         """One stage on arbitrary inputs (the golden check): its outputs, in table order,
         as arrays of their own."""
-        if name in self.sessions:
-            entry = self._bound[name].entry
-            return self.sessions[name].run([t.name for t in entry.outputs], feeds)
         bound = self._bound[name]
+        if name in self.sessions:
+            return self.sessions[name].run([t.name for t in bound.entry.outputs], feeds)
         t = feeds["embeds"].shape[1] if "embeds" in feeds else 0
         out = bound.run(feeds, t)
         return [np.array(out[t.name]) for t in bound.entry.outputs]
