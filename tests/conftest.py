@@ -45,3 +45,21 @@ def tiny_fp32_bundle(tmp_path_factory):
                                  eval_frames=3, calib_frames=2, reason_tokens=8,
                                  target="x86-cpu", backends=dict.fromkeys(STAGES, "onnxruntime")))
     return out
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    """tests/test_bundle_loader.make_bundle's small valid bundle, one per test module."""
+    from tests.test_bundle_loader import make_bundle
+    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
+        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
+        return make_bundle(tmp_path_factory.mktemp("b") / "bundle")
+
+
+@pytest.fixture
+def bundle_dir(bundle, tmp_path):
+    """A copy of `bundle` for a test to change."""
+    import shutil
+    dst = tmp_path / "bundle"
+    shutil.copytree(bundle, dst, symlinks=True)
+    return dst

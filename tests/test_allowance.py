@@ -6,7 +6,7 @@ import pytest
 
 from runtime.allowance import MAX_FACTOR, AllowanceError, measure, probe_gflops, scaled
 from runtime.profiles import load_profile
-from tests.test_profile_cli import _profile, bundle, write_profile  # noqa: F401 (fixture)
+from tests.test_profile_cli import _profile, write_profile
 
 
 def test_factor_is_reference_over_probe_and_never_below_one():

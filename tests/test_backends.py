@@ -22,7 +22,7 @@ from edge.contract import STAGES
 from edge.targets import TARGETS, host_target, profile_target
 from runtime.bundle import BundleError, load_bundle
 from runtime.profiles import ProfileError, load_profile, parse_profile
-from tests.test_bundle_loader import _manifest, _refused, _write_manifest, bundle_dir, bundle_template  # noqa: F401
+from tests.test_bundle_loader import _manifest, _refused, _write_manifest
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402

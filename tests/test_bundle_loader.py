@@ -141,21 +141,6 @@ def make_bundle(root: Path, cfg=CFG) -> Path:
                         weights={"all": "untrained (seed 0)"}, accuracy={})
 
 
-@pytest.fixture(scope="module")
-def bundle_template(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("b") / "bundle")
-
-
-@pytest.fixture
-def bundle_dir(bundle_template, tmp_path):
-    import shutil
-    dst = tmp_path / "bundle"
-    shutil.copytree(bundle_template, dst, symlinks=True)
-    return dst
-
-
 def _manifest(d: Path) -> dict:
     return json.loads((d / "manifest.json").read_text())
 

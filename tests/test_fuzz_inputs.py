@@ -22,7 +22,6 @@ import pytest
 
 from cli.main import main
 from runtime.profiles import ProfileError, load_profile
-from tests.test_bundle_loader import make_bundle
 
 N_MANIFEST = int(os.environ.get("FUZZ_CASES", 320))       # more: FUZZ_CASES=5000
 N_PROFILE = int(os.environ.get("FUZZ_CASES", 320))
@@ -107,13 +106,6 @@ def _seeds(n: int, kind: str) -> list[int]:
     one = os.environ.get("FUZZ_SEED")
     start = {"manifest": 0, "profile": 100_000}[kind]
     return [int(one)] if one else [start + i for i in range(n)]
-
-
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("fz") / "bundle")
 
 
 def _manifest_cases(base: dict, n: int) -> list[tuple[int, str]]:

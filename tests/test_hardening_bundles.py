@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ import pytest
 
 from cli.main import main
 from tests.test_bundle_loader import (CFG, _graph, _manifest, _rehash, _relocate_external,
-                                      _write_manifest, make_bundle)
+                                      _write_manifest)
 
 onnx = pytest.importorskip("onnx")
 from onnx import helper  # noqa: E402
@@ -214,13 +213,6 @@ ROWS = {
 }
 
 
-@pytest.fixture(scope="module")
-def template(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("hb") / "bundle")
-
-
 class OrtSpy:
     """Counts onnxruntime sessions created and runs made while a CLI command runs."""
 
@@ -247,14 +239,12 @@ class OrtSpy:
 
 @pytest.mark.parametrize("command", ["run", "profile"])
 @pytest.mark.parametrize("row", list(ROWS))
-def test_damaged_bundle_is_refused_with_one_line_and_exit_2(row, command, template, tmp_path,
+def test_damaged_bundle_is_refused_with_one_line_and_exit_2(row, command, bundle_dir, tmp_path,
                                                             capsys, monkeypatch):
     damage, words, reached = ROWS[row]
-    bundle = tmp_path / "bundle"
-    shutil.copytree(template, bundle, symlinks=True)
-    damage(bundle, tmp_path)
+    damage(bundle_dir, tmp_path)
     spy = OrtSpy(monkeypatch)
-    rc = main([command, "--profile", "cpu-2core", "--bundle", str(bundle), "--ticks", "3"])
+    rc = main([command, "--profile", "cpu-2core", "--bundle", str(bundle_dir), "--ticks", "3"])
     out, err = capsys.readouterr()
     assert rc == 2, (out, err)
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err

@@ -197,18 +197,10 @@ def test_a_real_allocation_over_the_budget_is_seen_and_the_loop_itself_does_not_
 
 # --- row 5 in the suite: a short soak through onnxruntime --------------------------------
 
-@pytest.fixture(scope="module")
-def soak_bundle(tmp_path_factory):
-    from tests.test_bundle_loader import make_bundle
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("soak") / "bundle")
-
-
 SOAK_TICKS, SOAK_WARMUP = 1500, 300
 
 
-def test_short_soak_through_onnxruntime_holds_memory_and_raises_nothing(soak_bundle):
+def test_short_soak_through_onnxruntime_holds_memory_and_raises_nothing(bundle):
     """1,500 ticks of the tiny bundle through BundleStages with reasoning every 5 ticks, on
     a FakeClock (no sleeping; each answer completes in its tick). After 300 warm-up
     ticks the resident set must not grow by more than 1 MB; no tick may raise."""
@@ -219,7 +211,7 @@ def test_short_soak_through_onnxruntime_holds_memory_and_raises_nothing(soak_bun
     # +0.1 MB with the advice off. Off here, so the test sees what the loop retains.
     hugepages = _set_madvise_hugepage(False)
     try:
-        _soak(soak_bundle)
+        _soak(bundle)
     finally:
         _set_madvise_hugepage(hugepages)
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import shutil
 import zipfile
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from tests.test_bundle_loader import _manifest, _rehash, _write_manifest, make_bundle
+from tests.test_bundle_loader import _manifest, _rehash, _write_manifest
 
 ALL = ("run", "profile", "inspect")
 LOADED = ("run", "profile")          # rows refused by the golden check (inspect runs none)
@@ -190,13 +189,6 @@ ROWS = {
 }
 
 
-@pytest.fixture(scope="module")
-def template(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("hm") / "bundle")
-
-
 def _cli(command: str, bundle: Path) -> list[str]:
     if command == "inspect":
         return ["inspect", str(bundle)]
@@ -207,12 +199,10 @@ CASES = [(row, cmd) for row, (_, _, cmds) in ROWS.items() for cmd in ALL]
 
 
 @pytest.mark.parametrize("row,command", CASES)
-def test_manifest_damage_gives_one_line_and_exit_2(row, command, template, tmp_path, capsys):
+def test_manifest_damage_gives_one_line_and_exit_2(row, command, bundle_dir, tmp_path, capsys):
     damage, words, refusing = ROWS[row]
-    bundle = tmp_path / "bundle"
-    shutil.copytree(template, bundle, symlinks=True)
-    damage(bundle, tmp_path)
-    rc = main(_cli(command, bundle))
+    damage(bundle_dir, tmp_path)
+    rc = main(_cli(command, bundle_dir))
     out, err = capsys.readouterr()
     assert "Traceback" not in err
     if command not in refusing:             # profile: 1 when this host misses a target
@@ -226,11 +216,9 @@ def test_manifest_damage_gives_one_line_and_exit_2(row, command, template, tmp_p
     assert "warm-up" not in out
 
 
-def test_the_valid_bundle_inspects_and_a_writers_inf_figure_shows(template, tmp_path, capsys):
-    bundle = tmp_path / "bundle"
-    shutil.copytree(template, bundle, symlinks=True)
-    m = _manifest(bundle)
+def test_the_valid_bundle_inspects_and_a_writers_inf_figure_shows(bundle_dir, capsys):
+    m = _manifest(bundle_dir)
     m["accuracy"] = {"perplexity": {"text_tokens": 10, "fp32": "inf", "candidate": 3.0, "ratio": "nan"}}
-    _write_manifest(bundle, m)
-    assert main(["inspect", str(bundle)]) == 0
+    _write_manifest(bundle_dir, m)
+    assert main(["inspect", str(bundle_dir)]) == 0
     assert "perplexity (10 tokens): inf -> 3.000" in capsys.readouterr().out

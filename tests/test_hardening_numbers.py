@@ -9,16 +9,8 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
-from tests.test_bundle_loader import make_bundle
 
 SHIPPED = Path(__file__).resolve().parents[1] / "profiles" / "cpu-2core.toml"
-
-
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("hn") / "bundle")
 
 
 def _one_line_2(rc, out, err, *words):

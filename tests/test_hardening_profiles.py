@@ -14,7 +14,6 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
-from tests.test_bundle_loader import make_bundle
 
 SHIPPED = Path(__file__).resolve().parents[1] / "profiles" / "cpu-2core.toml"
 
@@ -57,13 +56,6 @@ ROWS = {
     "a newer schema version":
         (lambda t: t.replace("version = 1", "version = 2"), ["version must be 1, got 2"]),
 }
-
-
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("hp") / "bundle")
 
 
 def _write(tmp_path: Path, text: str) -> Path:

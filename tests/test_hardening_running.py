@@ -35,14 +35,6 @@ from tests.test_loop import CFG, fast_profile, frames, profile
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    from tests.test_bundle_loader import make_bundle
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("r2") / "bundle")
-
-
 def _replay(tmp_path: Path, n: int = 5) -> Path:
     root = tmp_path / "drive"
     write_replay(frames(n), root)

@@ -347,15 +347,7 @@ def test_a_sensor_that_hangs_for_good_gets_safe_stop_every_tick_on_time(tmp_path
 
 # --- end to end: `dsdrive-edge run` on a replay with bad frames ------------------------------
 
-@pytest.fixture(scope="module")
-def cli_bundle(tmp_path_factory):
-    from tests.test_bundle_loader import make_bundle
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("cli") / "bundle")
-
-
-def test_run_cli_holds_on_bad_replay_frames_and_logs_why(cli_bundle, tmp_path, capsys):
+def test_run_cli_holds_on_bad_replay_frames_and_logs_why(bundle, tmp_path, capsys):
     from cli.main import main
     from world.replay import write_replay
     from tests.test_loop import fast_profile
@@ -367,7 +359,7 @@ def test_run_cli_holds_on_bad_replay_frames_and_logs_why(cli_bundle, tmp_path, c
     (tmp_path / "drive/measurements/0006.json").write_text(
         json.dumps({"speed": 5.0, "instruction": bad_text.instruction, "timestamp": 0.6}))
     log = tmp_path / "ticks.jsonl"
-    rc = main(["run", "--profile", fast_profile(tmp_path), "--bundle", str(cli_bundle),
+    rc = main(["run", "--profile", fast_profile(tmp_path), "--bundle", str(bundle),
                "--source", f"replay:{tmp_path / 'drive'}", "--log", str(log)])
     out = capsys.readouterr().out
     assert rc == 0, out

@@ -442,14 +442,6 @@ def test_instruction_change_restarts_reasoning():
 
 # --- the CLI ------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def cli_bundle(tmp_path_factory):
-    from tests.test_bundle_loader import make_bundle
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("cli") / "bundle")
-
-
 def fast_profile(tmp_path, **loop) -> str:
     from importlib import resources
     text = resources.files("profiles").joinpath("cpu-2core.toml").read_text()
@@ -461,10 +453,10 @@ def fast_profile(tmp_path, **loop) -> str:
     return str(path)
 
 
-def test_run_cli_logs_every_tick(cli_bundle, tmp_path, capsys):
+def test_run_cli_logs_every_tick(bundle, tmp_path, capsys):
     from cli.main import main
     log = tmp_path / "ticks.jsonl"
-    rc = main(["run", "--profile", fast_profile(tmp_path), "--bundle", str(cli_bundle),
+    rc = main(["run", "--profile", fast_profile(tmp_path), "--bundle", str(bundle),
                "--ticks", "4", "--log", str(log)])
     out = capsys.readouterr().out
     assert rc == 0, out
@@ -482,10 +474,10 @@ def test_run_cli_missing_default_bundle_says_how_to_build_it(capsys):
     assert err.count("\n") == 0 and "dsdrive-edge quantize" in err
 
 
-def test_run_cli_refuses_a_budget_too_small(cli_bundle, tmp_path, capsys):
+def test_run_cli_refuses_a_budget_too_small(bundle, tmp_path, capsys):
     from cli.main import main
     rc = main(["run", "--profile", fast_profile(tmp_path, memory_budget_mb="20"),
-               "--bundle", str(cli_bundle), "--ticks", "1", "--quiet"])
+               "--bundle", str(bundle), "--ticks", "1", "--quiet"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.count("\n") == 0 and "budget of 20 MB" in err
 
@@ -499,9 +491,9 @@ def test_run_cli_bad_profile_and_bad_bundle(tmp_path, capsys):
     assert "manifest.json: missing" in err and "Traceback" not in err
 
 
-def test_run_cli_on_another_host_says_its_times_are_this_hosts(cli_bundle, capsys):
+def test_run_cli_on_another_host_says_its_times_are_this_hosts(bundle, capsys):
     from cli.main import main
-    assert main(["run", "--profile", "orin", "--bundle", str(cli_bundle), "--ticks", "2"]) == 0
+    assert main(["run", "--profile", "orin", "--bundle", str(bundle), "--ticks", "2"]) == 0
     out = capsys.readouterr().out
     assert "providers not available here" in out and "CPUExecutionProvider" in out
     assert "Every time below is this host's" in out and "(times measured on this host" in out

@@ -5,10 +5,7 @@ import json
 import re
 from pathlib import Path
 
-import pytest
-
 from cli.main import main
-from tests.test_bundle_loader import make_bundle
 
 SHIPPED = Path(__file__).resolve().parents[1] / "profiles" / "cpu-2core.toml"
 
@@ -24,13 +21,6 @@ def write_profile(tmp_path: Path, **loop) -> Path:
     path = tmp_path / "test-profile.toml"
     path.write_text(text)
     return path
-
-
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:       # versions() would import torch (3 s)
-        mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        return make_bundle(tmp_path_factory.mktemp("b") / "bundle")
 
 
 def _profile(bundle, profile, tmp_path, *extra) -> tuple[int, dict]:

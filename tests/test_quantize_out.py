@@ -12,7 +12,7 @@ import pytest
 
 from cli.main import main
 from quantize.bundle_writer import BundleWriteError, check_out_dir, is_our_bundle
-from tests.test_bundle_loader import bundle_template, make_bundle  # noqa: F401  (fixture)
+from tests.test_bundle_loader import make_bundle
 
 
 def _quantize(capsys, out) -> tuple[int, str]:
