@@ -20,13 +20,9 @@ def test_round_trip():
     np.testing.assert_allclose(got, WP, atol=0.005 + 1e-6)
 
 
-def test_last_marker_wins_case_insensitive():
-    text = ("Plan waypoints: (9, 9), (9, 9), (9, 9), (9, 9), (9, 9). Final answer. "
-            "WAYPOINTS: (1, 2), (3, 4), (5, 6), (7, 8), (9, 10)")
-    np.testing.assert_array_equal(parse_waypoints(text), np.arange(1, 11).reshape(5, 2))
-
-
 @pytest.mark.parametrize("text", [
+    ("Plan waypoints: (9, 9), (9, 9), (9, 9), (9, 9), (9, 9). Final answer. "   # the last
+     "WAYPOINTS: (1, 2), (3, 4), (5, 6), (7, 8), (9, 10)"),                     # marker wins
     "Waypoints:(1,2),(3,4),(5,6),(7,8),(9,10)",
     "waypoints = [(1, 2), (3, 4), (5, 6), (7, 8), (9, 10)]",
     "Waypoints: [[1, 2], [3, 4], [5, 6], [7, 8], [9, 10]]",

@@ -246,18 +246,28 @@ def test_missing_file(bundle_dir):
     _refused(bundle_dir, "reason.onnx", "missing")
 
 
-def test_missing_stage(bundle_dir):
-    m = _manifest(bundle_dir)
-    del m["stages"]["reason"]
-    _write_manifest(bundle_dir, m)
-    _refused(bundle_dir, "missing reason")
+# manifest edit -> words in the refusal
+MANIFEST_EDITS = {
+    "missing stage": (lambda m: m["stages"].pop("reason"), ["missing reason"]),
+    "newer version": (lambda m: m.update(version=2), ["version 2 is newer", "upgrade"]),
+    "dotdot path": (lambda m: m["files"].update({"../outside.bin": {"sha256": "0" * 64,
+                                                                   "bytes": 1}}),
+                    ["'../outside.bin'", "leaves the bundle directory"]),
+    "absolute path": (lambda m: m["stages"]["encoder"].update(file="/etc/passwd"),
+                      ["'/etc/passwd'", "absolute"]),
+    "table disagrees with design": (
+        lambda m: m["stages"]["backbone"]["inputs"][2]["shape"].__setitem__(3, 100),
+        ["stage backbone", "in the design table"]),
+}
 
 
-def test_newer_version(bundle_dir):
+@pytest.mark.parametrize("edit", list(MANIFEST_EDITS))
+def test_manifest_edit_is_refused(edit, bundle_dir):
+    change, words = MANIFEST_EDITS[edit]
     m = _manifest(bundle_dir)
-    m["version"] = 2
+    change(m)
     _write_manifest(bundle_dir, m)
-    _refused(bundle_dir, "version 2 is newer", "upgrade")
+    _refused(bundle_dir, *words)
 
 
 def test_unknown_version_and_format(bundle_dir):
@@ -268,20 +278,6 @@ def test_unknown_version_and_format(bundle_dir):
     m["version"], m["format"] = 1, "something-else"
     _write_manifest(bundle_dir, m)
     _refused(bundle_dir, "format 'something-else'")
-
-
-def test_dotdot_path(bundle_dir):
-    m = _manifest(bundle_dir)
-    m["files"]["../outside.bin"] = {"sha256": "0" * 64, "bytes": 1}
-    _write_manifest(bundle_dir, m)
-    _refused(bundle_dir, "'../outside.bin'", "leaves the bundle directory")
-
-
-def test_absolute_path(bundle_dir):
-    m = _manifest(bundle_dir)
-    m["stages"]["encoder"]["file"] = "/etc/passwd"
-    _write_manifest(bundle_dir, m)
-    _refused(bundle_dir, "'/etc/passwd'", "absolute")
 
 
 def test_symlink_leaving_the_directory(bundle_dir, tmp_path):
@@ -315,13 +311,6 @@ def test_external_data_not_hashed(bundle_dir):
     (bundle_dir / "unlisted.data").write_bytes((bundle_dir / "plan_heads.onnx.data").read_bytes())
     _relocate_external(bundle_dir, "unlisted.data")
     _refused(bundle_dir, "'unlisted.data'", "not listed (hashed)")
-
-
-def test_manifest_table_disagrees_with_design(bundle_dir):
-    m = _manifest(bundle_dir)
-    m["stages"]["backbone"]["inputs"][2]["shape"][3] = 100
-    _write_manifest(bundle_dir, m)
-    _refused(bundle_dir, "stage backbone", "in the design table")
 
 
 def test_graph_disagrees_with_manifest(bundle_dir):
