@@ -81,18 +81,10 @@ def fixed_rss() -> float:
     return 100.0
 
 
-def make_loop(source, stages=None, clock=None, **kw):
-    clock = clock or FakeClock(10.0)
-    st = stages or FakeStages(CFG, cost_s={"encode": 0.02, "backbone": 0.005, "plan": 0.001,
-                                           "reason_step": 0.004}, advance=clock.advance)
-    fake = st.inner if isinstance(st, FaultyStages) else st
-    prof = kw.pop("prof", None) or profile()
-    options = LoopOptions(clock=clock, sleep=clock.sleep, preprocess=cheap_preprocess,
-                          rss=kw.pop("rss", fixed_rss), **kw)
-    loop = Loop(st, source, prof, cfg=CFG, tokenizer=fake.tokenizer, embeddings=fake.embeddings,
-                options=options)
-    loop.start(check_memory=False)
-    return loop
+def make_loop(source, **kw):
+    """The real Loop, started, over FakeStages with tick costs on a FakeClock."""
+    from tests.hardening_helpers import hloop        # (that module imports this one)
+    return hloop(source, **kw)
 
 
 # --- exactness of the KV strategy (fake stages, full recomputation as the oracle) ---------
