@@ -58,8 +58,9 @@ HELD = {
     "speed not a number": (_bad(speed="fast"), "speed must be a number"),
     **{f"{cam} camera {kind}": _cam(cam, kind) for cam in ("front", "left", "right", "rear")
        for kind in ("shape", "channels first", "dtype", "NaN pixels", "missing")},
-    "lidar over MAX_RAW_POINTS": (_bad(lidar=np.zeros((MAX_RAW_POINTS + 1, 4), np.float32)),
-                                  f"lidar has {MAX_RAW_POINTS + 1} points, more than"),
+    "lidar over MAX_RAW_POINTS": (
+        _bad(lidar=np.zeros((MAX_RAW_POINTS + 1, 4), np.float32)),
+        f"lidar has {MAX_RAW_POINTS + 1} points, more than {MAX_RAW_POINTS}"),
     "lidar 3 columns": (_bad(lidar=np.zeros((10, 3), np.float32)), "lidar has shape (10, 3)"),
     "lidar int dtype": (_bad(lidar=np.zeros((10, 4), np.int32)), "lidar has dtype int32"),
     "lidar missing": (_bad(lidar=None), "lidar must be a numpy array, got NoneType"),
@@ -68,6 +69,7 @@ HELD = {
     "timestamp NaN": (_bad(timestamp=float("nan")), "timestamp is not finite"),
     "instruction bytes, not UTF-8": (_bad(instruction=b"Turn left \xff\xfe"),
                                      "instruction must be a str, got bytes"),
+    "instruction bytes only": (_bad(instruction=b"\xff\xfe"), "instruction must be a str"),
     "instruction with a lone surrogate": (_bad(instruction="Turn left \udcff here"),
                                           "instruction is not valid text (unpaired surrogate)"),
     "instruction with a control character": (_bad(instruction="Turn\x00left"),
@@ -75,6 +77,7 @@ HELD = {
     "instruction over MAX_TEXT_CHARS": (_bad(instruction="go " * 700),
                                         f"instruction has 2100 characters, more than {MAX_TEXT_CHARS}"),
     "instruction empty": (_bad(instruction="   "), "instruction is empty"),
+    "instruction two spaces": (_bad(instruction="  "), "instruction is empty"),
     "notice with a lone surrogate": (_bad(notice="Stop \ud800"), "notice is not valid text"),
     "not a Frame": (lambda i: None, "expected a Frame, got NoneType"),
 }
@@ -92,7 +95,7 @@ def test_bad_frame_holds_the_last_plan_and_logs_why(row, tmp_path):
     assert bad.fault.startswith("bad frame: ") and words in bad.fault, bad.fault
     assert "\n" not in bad.fault
     assert rows[5]["fault"] == bad.fault and rows[5]["controls"] == rows[4]["controls"]
-    assert rows[5]["waypoints"] is None and not bad.missed
+    assert rows[5]["waypoints"] is None and bad.waypoints is None and not bad.missed
     assert [r.action for r in recs[6:]] == ["plan"] * 3
     assert recs[6].frame_index == 5                   # the bad frame never entered the history
     assert loop.summary.bad_frames == 1 and loop.summary.held == 1

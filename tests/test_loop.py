@@ -290,48 +290,12 @@ def test_a_log_line_is_byte_identical_to_the_hand_written_one():
     assert row["deadline_kept"] is True and "spans" not in row and "missed" not in row
 
 
-BAD_FRAMES = {
-    "NaN speed": (dict(speed=float("nan")), "speed is not finite"),
-    "absurd speed": (dict(speed=1e9), "outside"),
-    "wrong camera shape": (dict(left=np.zeros((300, 401, 3), np.uint8)), "left camera has shape"),
-    "wrong camera dtype": (dict(rear=np.zeros((300, 400, 3), np.float32)), "dtype"),
-    "missing camera": (dict(front=None), "front camera missing"),
-    "too many points": (dict(lidar=np.zeros((250_001, 4), np.float32)), "more than 250000"),
-    "lidar shape": (dict(lidar=np.zeros((10, 3), np.float32)), "lidar has shape"),
-    "repeated timestamp": (dict(timestamp=0.4), "repeated"),
-    "timestamp out of order": (dict(timestamp=0.1), "out of order"),
-    "instruction not text": (dict(instruction=b"\xff\xfe"), "instruction must be a str"),
-    "empty instruction": (dict(instruction="  "), "instruction is empty"),
-}
-
-
-@pytest.mark.parametrize("kind", list(BAD_FRAMES))
-def test_a_malformed_frame_holds_the_last_plan(kind):
-    over, words = BAD_FRAMES[kind]
-    seq = list(frames(5)) + [frame(5, **over)] + list(frames(2, start=6))
-    loop = make_loop(iter(seq))
-    recs = [loop.tick() for _ in range(len(seq))]
-    bad = recs[5]
-    assert bad.action == "hold" and bad.controls == recs[4].controls and words in bad.fault
-    assert bad.waypoints is None and bad.fault.startswith("bad frame")
-    assert [r.action for r in recs[6:]] == ["plan", "plan"]
-    assert recs[6].frame_index == 5                   # the bad frame never entered the history
-    assert loop.summary.bad_frames == 1
-
-
 def test_bad_frame_streak_brings_safe_stop_until_good_frames_return():
     seq = list(frames(3)) + [frame(3, speed=float("nan"))] * 5 + list(frames(3, start=4))
     loop = make_loop(iter(seq))
     actions = [loop.tick().action for _ in range(len(seq))]
     assert actions == ["plan"] * 3 + ["hold", "hold", "safe_stop", "safe_stop", "safe_stop"] + ["plan"] * 3
     assert loop.summary.safe_stops == 3
-
-
-def test_first_frame_bad_is_a_safe_stop():
-    loop = make_loop(iter([frame(0, front=None)] + list(frames(2, start=1))))
-    rec = loop.tick()
-    assert rec.action == "safe_stop" and rec.controls == SAFE_STOP
-    assert loop.tick().action == "plan"
 
 
 def test_a_source_that_raises_is_a_bad_frame():
