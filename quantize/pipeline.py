@@ -15,6 +15,7 @@ reports progress through a callback; training.quantize_job calls it for the comm
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,7 +39,7 @@ from quantize.precision import (DEFAULT_SPEC, PrecisionError, QuantContext, pars
 from quantize.report import GraphSide, TorchSide, calibration_feeds, compare, eval_data, run_side
 from quantize.stage_set import StageSet
 from quantize.stages import STAGE_MODULES, example_inputs, run_torch
-from quantize.target import TargetError, choose_backends, parse_backends
+from quantize.target import TargetError, choose_backends, output_scale, parse_backends
 from quantize.workdir import Workdir, WorkdirError, check_workdir
 from runtime.bundle import BundleError, load_bundle
 from runtime.stages import FIXED_SHAPE_STAGES, BundleStages, cpu_session
@@ -139,10 +140,6 @@ def _max_abs(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> float:
     return max(float(np.abs(a[k].astype(np.float64) - b[k]).max()) for k in a)
 
 
-def _scale(outs: dict[str, np.ndarray]) -> float:
-    return max(1.0, max(float(np.abs(v).max()) for v in outs.values()))
-
-
 def _ort_run(path: Path, spec: StageSpec, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     s = cpu_session(path, fixed_shapes=spec.name in FIXED_SHAPE_STAGES)
     return dict(zip([t.name for t in spec.outputs],
@@ -174,11 +171,9 @@ def golden_set(cfg: ModelConfig, s: StageSet) -> tuple[dict[str, np.ndarray], di
         outs = dict(zip([t.name for t in specs[name].outputs],
                         stages.run_outputs(name, {t.name: feeds[t.name]
                                                   for t in specs[name].inputs})))
-        for k, v in feeds.items():
-            golden[f"{name}.in.{k}"] = v
-        for k, v in outs.items():
-            golden[f"{name}.out.{k}"] = v
-        base = FP32_ATOL * _scale(outs)
+        golden.update({f"{name}.in.{k}": v for k, v in feeds.items()})
+        golden.update({f"{name}.out.{k}": v for k, v in outs.items()})
+        base = FP32_ATOL * output_scale(outs)
         exact = (s.precisions[name] == Precision.FP32
                  and s.settings[name].get("inference_precision", "f32") == "f32")
         tol[name] = base if exact else max(base, _max_abs(outs, s.torch_outs[name]))
@@ -217,7 +212,7 @@ def _checked(name: str, what: str, path: Path, spec: StageSpec, feeds: dict[str,
              torch_out: dict[str, np.ndarray]) -> Fp32Graph:
     """The graph at path against PyTorch's outputs; QuantizeError past FP32_ATOL."""
     parity = _max_abs(_ort_run(path, spec, feeds), torch_out)
-    if parity > FP32_ATOL * _scale(torch_out):
+    if parity > FP32_ATOL * output_scale(torch_out):
         raise QuantizeError(f"{name}: {what} differs from PyTorch by {parity:.2e} "
                             f"(> {FP32_ATOL:g} x output scale)")
     return Fp32Graph(path, torch_out, parity)
@@ -410,9 +405,16 @@ class _Steps:
     def __init__(self, progress: Progress):
         self.progress, self.timings, self.t0 = progress, {}, time.perf_counter()
 
-    def step(self, name: str, msg: str) -> "_Timer":
+    @contextlib.contextmanager
+    def step(self, name: str, msg: str):
+        """Time the block as step `name`; its "done" line only when it ends without error."""
         self.progress("step", msg)
-        return _Timer(name, self.timings, self.progress)
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[name] = time.perf_counter() - t
+        self.progress("done", f"{self.timings[name]:.1f} s")
 
     def status(self, msg: str) -> None:
         self.progress("status", msg)
@@ -423,19 +425,3 @@ class _Steps:
     def total(self) -> dict[str, float]:
         self.timings["total"] = time.perf_counter() - self.t0
         return self.timings
-
-
-class _Timer:
-    def __init__(self, name, timings, progress):
-        self.name, self.timings, self.progress = name, timings, progress
-
-    def __enter__(self):
-        self.t = time.perf_counter()
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        dt = time.perf_counter() - self.t
-        self.timings[self.name] = dt
-        if exc_type is None:
-            self.progress("done", f"{dt:.1f} s")
-        return False

@@ -372,8 +372,9 @@ def _error(outs: list, torch_out: dict[str, np.ndarray], names: list[str]) -> fl
                for o, n in zip(outs, names))
 
 
-def _scale(torch_out: dict[str, np.ndarray]) -> float:
-    return max(max(float(np.abs(v).max()) for v in torch_out.values()), 1.0)
+def output_scale(outs: dict[str, np.ndarray]) -> float:
+    """max(1, max |out|): the unit the fp32 tolerances are stated in."""
+    return max(1.0, max(float(np.abs(v).max()) for v in outs.values()))
 
 
 def _accuracy(spec: StageSpec, cands: list[Candidate], feeds: dict[str, np.ndarray],
@@ -392,7 +393,7 @@ def _accuracy(spec: StageSpec, cands: list[Candidate], feeds: dict[str, np.ndarr
 def accurate_enough(err: dict[str, float], torch_out: dict[str, np.ndarray]) -> str | None:
     """Why OpenVINO's graph is not accurate enough to ship, or None: it may be off PyTorch
     by twice onnxruntime's own error, or by FP32_SLACK of the output scale."""
-    allowed = max(2.0 * err[ONNXRUNTIME], FP32_SLACK * _scale(torch_out))
+    allowed = max(2.0 * err[ONNXRUNTIME], FP32_SLACK * output_scale(torch_out))
     if not np.isfinite(err[OPENVINO]) or err[OPENVINO] > allowed:
         return (f"its output is off PyTorch's by {err[OPENVINO]:.3g} (onnxruntime's by "
                 f"{err[ONNXRUNTIME]:.3g}; allowed {allowed:.3g})")
