@@ -19,6 +19,16 @@ from tests.test_loop import CFG, cheap_preprocess, fixed_rss, profile
 COSTS = {"encode": 0.02, "backbone": 0.005, "plan": 0.001, "reason_step": 0.004}   # s
 
 
+class OpenFile:
+    """Unpickling creates `marker` through builtins.open (what a hostile pickle would do)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
 def fake_stages(clock: FakeClock, **kw) -> FakeStages:
     return FakeStages(CFG, cost_s=kw.pop("cost_s", COSTS), advance=clock.advance, **kw)
 

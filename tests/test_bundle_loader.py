@@ -313,21 +313,25 @@ def test_external_data_not_hashed(bundle_dir):
     _refused(bundle_dir, "'unlisted.data'", "not listed (hashed)")
 
 
-def test_graph_disagrees_with_manifest(bundle_dir):
-    """A graph whose plan_heads input is 1 wider than the manifest (and design) say."""
+def _graph_wider(d: Path, _=None) -> None:
+    """plan_heads.onnx whose input is 1 wider than the manifest (and design) say."""
     from edge.contract import stage_specs
-    from runtime.profiles import load_profile
-    from runtime.stages import BundleStages
     spec = stage_specs(CFG)["plan_heads"]
-    d = CFG.backbone.dim + 1
-    bad = dataclasses.replace(spec, inputs=(dataclasses.replace(spec.inputs[0], shape=(1, d)),))
+    w = CFG.backbone.dim + 1
+    bad = dataclasses.replace(spec, inputs=(dataclasses.replace(spec.inputs[0], shape=(1, w)),))
     model = _graph(bad, [helper.make_node("MatMul", ["hidden", "w"], ["wp"]),
                          helper.make_node("Reshape", ["wp", "s"], ["waypoints"]),
                          helper.make_node("MatMul", ["hidden", "w2"], ["end_logits"])],
-                   {"w": np.zeros((d, 10), np.float32), "s": np.array([1, 5, 2], np.int64),
-                    "w2": np.zeros((d, 2), np.float32)})
-    (bundle_dir / "plan_heads.onnx").write_bytes(model.SerializeToString())
-    _rehash(bundle_dir, "plan_heads.onnx")
+                   {"w": np.zeros((w, 10), np.float32), "s": np.array([1, 5, 2], np.int64),
+                    "w2": np.zeros((w, 2), np.float32)})
+    (d / "plan_heads.onnx").write_bytes(model.SerializeToString())
+    _rehash(d, "plan_heads.onnx")
+
+
+def test_graph_disagrees_with_manifest(bundle_dir):
+    from runtime.profiles import load_profile
+    from runtime.stages import BundleStages
+    _graph_wider(bundle_dir)
     b = load_bundle(bundle_dir)
     with pytest.raises(BundleError, match=r"plan_heads.onnx: input hidden is float32 \[1, 65\] "
                                           r"in the graph, float32 \[1, 64\] in the manifest"):

@@ -17,21 +17,12 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from tests.test_bundle_loader import (CFG, _graph, _manifest, _rehash, _relocate_external,
-                                      _write_manifest)
+from tests.hardening_helpers import OpenFile as Evil
+from tests.test_bundle_loader import (CFG, _graph, _graph_wider, _manifest, _rehash,
+                                      _relocate_external, _write_manifest)
 
 onnx = pytest.importorskip("onnx")
 from onnx import helper  # noqa: E402
-
-
-class Evil:
-    """Unpickling this creates the marker file (what a hostile pickle would do)."""
-
-    def __init__(self, marker: Path):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
 
 
 def _cut(path: Path, keep: int) -> None:
@@ -58,23 +49,6 @@ def _onnx_header_only(d: Path, _):
     header.ClearField("graph")
     p.write_bytes(header.SerializeToString())
     _rehash(d, "encoder.onnx")
-
-
-def _graph_wider(d: Path, _):
-    """plan_heads.onnx whose input is 1 wider than the manifest (and design) say."""
-    import dataclasses
-
-    from edge.contract import stage_specs
-    spec = stage_specs(CFG)["plan_heads"]
-    w = CFG.backbone.dim + 1
-    bad = dataclasses.replace(spec, inputs=(dataclasses.replace(spec.inputs[0], shape=(1, w)),))
-    model = _graph(bad, [helper.make_node("MatMul", ["hidden", "w"], ["wp"]),
-                         helper.make_node("Reshape", ["wp", "s"], ["waypoints"]),
-                         helper.make_node("MatMul", ["hidden", "w2"], ["end_logits"])],
-                   {"w": np.zeros((w, 10), np.float32), "s": np.array([1, 5, 2], np.int64),
-                    "w2": np.zeros((w, 2), np.float32)})
-    (d / "plan_heads.onnx").write_bytes(model.SerializeToString())
-    _rehash(d, "plan_heads.onnx")
 
 
 def _unknown_op(d: Path, _):

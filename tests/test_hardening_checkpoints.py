@@ -18,16 +18,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from edge.weights.checkpoint import CheckpointError, read_torch_checkpoint  # noqa: E402
-
-
-class OpenFile:
-    """Unpickling creates `marker` through builtins.open."""
-
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
+from tests.hardening_helpers import OpenFile  # noqa: E402
 
 
 class System:
