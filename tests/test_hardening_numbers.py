@@ -21,27 +21,20 @@ def _one_line_2(rc, out, err, *words):
     assert "warm-up" not in out and "warming up" not in err
 
 
-@pytest.mark.parametrize("flags, words", [
-    (["--seconds", "nan"], "--seconds must be a finite number"),
-    (["--seconds", "inf"], "--seconds must be a finite number"),
-    (["--seconds", "-1"], "--seconds must be a finite number"),
-    (["--seconds", "1e300"], "--seconds must be a finite number"),
-    (["--ticks", "-1"], "--ticks must be in 1.."),
-    (["--ticks", "0"], "--ticks must be in 1.."),
-    (["--ticks", str(10**12)], "--ticks must be in 1.."),
+@pytest.mark.parametrize("command, flags, words", [
+    ("run", ["--seconds", "nan"], "--seconds must be a finite number"),
+    ("run", ["--seconds", "inf"], "--seconds must be a finite number"),
+    ("run", ["--seconds", "-1"], "--seconds must be a finite number"),
+    ("run", ["--seconds", "1e300"], "--seconds must be a finite number"),
+    ("run", ["--ticks", "-1"], "--ticks must be in 1.."),
+    ("run", ["--ticks", "0"], "--ticks must be in 1.."),
+    ("run", ["--ticks", str(10**12)], "--ticks must be in 1.."),
+    ("profile", ["--ticks", "0"], "--ticks must be in 1.."),
+    ("profile", ["--ticks", str(10**9)], "--ticks must be in 1.."),
+    ("profile", ["--warmup-ticks", "-1"], "--warmup-ticks must be in 0.."),
 ])
-def test_run_refuses_a_bad_stop_number(flags, words, bundle, capsys):
-    rc = main(["run", "--profile", "cpu-2core", "--bundle", str(bundle), *flags])
-    _one_line_2(rc, *capsys.readouterr(), words)
-
-
-@pytest.mark.parametrize("flags, words", [
-    (["--ticks", "0"], "--ticks must be in 1.."),
-    (["--ticks", str(10**9)], "--ticks must be in 1.."),
-    (["--warmup-ticks", "-1"], "--warmup-ticks must be in 0.."),
-])
-def test_profile_refuses_a_bad_tick_count(flags, words, bundle, capsys):
-    rc = main(["profile", "--profile", "cpu-2core", "--bundle", str(bundle), *flags])
+def test_a_bad_stop_or_tick_number_is_refused(command, flags, words, bundle, capsys):
+    rc = main([command, "--profile", "cpu-2core", "--bundle", str(bundle), *flags])
     _one_line_2(rc, *capsys.readouterr(), words)
 
 

@@ -25,26 +25,20 @@ def _one_line(err: str) -> None:
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
 
 
-def test_cli_refuses_a_directory_that_is_not_a_bundle_and_keeps_it(tmp_path, capsys, monkeypatch):
-    v = tmp_path / "v"
-    (v / "sub").mkdir(parents=True)
-    (v / "precious.txt").write_text("x")
+@pytest.mark.parametrize("name, sub, file, text, words", [
+    ("v", "sub", "precious.txt", "x", "is not a bundle written by dsdrive-edge"),
+    ("home", ".config", "notes.md", "mine", ""),
+], ids=["not a bundle", "home-like"])
+def test_cli_refuses_a_directory_that_is_not_a_bundle_and_keeps_it(name, sub, file, text, words,
+                                                                   tmp_path, capsys, monkeypatch):
+    v = tmp_path / name
+    (v / sub).mkdir(parents=True)
+    (v / file).write_text(text)
     monkeypatch.setattr("quantize.pipeline.build_bundle", lambda *a, **k: pytest.fail("work began"))
     rc, err = _quantize(capsys, v)
-    assert rc == 2 and "is not a bundle written by dsdrive-edge" in err
+    assert rc == 2 and words in err
     _one_line(err)
-    assert (v / "precious.txt").read_text() == "x" and (v / "sub").is_dir()
-
-
-def test_cli_refuses_a_home_like_directory(tmp_path, capsys, monkeypatch):
-    home = tmp_path / "home"
-    (home / ".config").mkdir(parents=True)
-    (home / "notes.md").write_text("mine")
-    monkeypatch.setattr("quantize.pipeline.build_bundle", lambda *a, **k: pytest.fail("work began"))
-    rc, err = _quantize(capsys, home)
-    assert rc == 2
-    _one_line(err)
-    assert (home / "notes.md").exists()
+    assert (v / file).read_text() == text and (v / sub).is_dir()
 
 
 @pytest.mark.parametrize("case", ["a file", "under a file", "unwritable"])
