@@ -8,6 +8,7 @@ next to its final place and renamed into it, so a crash never leaves a half bund
 from __future__ import annotations
 
 import datetime as _dt
+import importlib
 import json
 import os
 import shutil
@@ -40,25 +41,22 @@ class StageArtifact:
     backend: str = "onnxruntime"        # the runtime the graph is built for (edge.targets)
 
 
+def _version_of(module: str) -> str:
+    try:
+        return importlib.import_module(module).__version__
+    except ImportError:                 # the writer itself needs no torch, nor OpenVINO
+        return "not installed"
+
+
 def versions() -> dict[str, str]:
     import onnxruntime
-    try:
-        import torch
-        torch_version = torch.__version__
-    except ImportError:                 # the writer itself needs no torch
-        torch_version = "not installed"
     try:
         from importlib.metadata import version
         own = version("dsdrive-edge")
     except Exception:
         own = "unknown"
-    try:
-        import openvino
-        openvino_version = openvino.__version__
-    except ImportError:
-        openvino_version = "not installed"
-    return {"torch": torch_version, "onnx": onnx.__version__,
-            "onnxruntime": onnxruntime.__version__, "openvino": openvino_version,
+    return {"torch": _version_of("torch"), "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__, "openvino": _version_of("openvino"),
             "dsdrive_edge": own}
 
 
@@ -97,9 +95,8 @@ def save_stage(model: onnx.ModelProto, path: Path) -> list[str]:
     The caller's proto is left as it was (onnx's external-data save rewrites the one it
     is given). Returns the names of the files written (relative to path's folder).
     """
-    copy = onnx.ModelProto()
-    copy.CopyFrom(model)
-    model = copy
+    model, given = onnx.ModelProto(), model
+    model.CopyFrom(given)
     data_name = path.name + ".data"
     big = any(t.raw_data and len(t.raw_data) >= EXTERNAL_MIN_BYTES or
               t.data_location == onnx.TensorProto.EXTERNAL for t in model.graph.initializer)
@@ -177,13 +174,8 @@ def check_dir(path: Path, flag: str, is_ours, not_ours: str) -> None:
 
 
 def check_out_dir(out_dir: Path) -> None:
-    """Raise BundleWriteError unless a bundle can go to out_dir without losing anything.
-
-    Accepted: a path that does not exist yet under a writable directory (parents are
-    created), an empty directory, or a bundle this writer made (replaced). Refused: a
-    file, a symlink, any other directory (never deleted or overwritten), a place that
-    cannot be written. Called by `quantize` before any work and again before the swap.
-    """
+    """check_dir for --out, where a bundle this writer made is replaced. Called by
+    `quantize` before any work and again before the swap."""
     check_dir(out_dir, "--out", is_our_bundle,
               "exists and is not a bundle written by dsdrive-edge (refusing to replace it; "
               "give a new or empty directory)")
@@ -198,10 +190,7 @@ def swap_in(new: Path, out_dir: Path) -> None:
     `.NAME.old-…` and no bundle at out_dir (never a half one).
     """
     check_out_dir(out_dir)              # again: the directory may have changed meanwhile
-    if not out_dir.exists():
-        os.rename(new, out_dir)
-        return
-    if not any(out_dir.iterdir()):
+    if not out_dir.exists() or not any(out_dir.iterdir()):
         os.rename(new, out_dir)         # onto an empty directory: atomic replace
         return
     old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:12]}"

@@ -52,12 +52,8 @@ def _dynamic_shapes(spec: StageSpec) -> dict:
 
 
 def _dynamic_axes(spec: StageSpec) -> dict:
-    axes = {}
-    for t in spec.inputs + spec.outputs:
-        named = {i: d for i, d in enumerate(t.shape) if isinstance(d, str)}
-        if named:
-            axes[t.name] = named
-    return axes
+    return {t.name: named for t in spec.inputs + spec.outputs
+            if (named := {i: d for i, d in enumerate(t.shape) if isinstance(d, str)})}
 
 
 def declare_io(model: onnx.ModelProto, spec: StageSpec) -> None:
@@ -86,13 +82,9 @@ def declare_io(model: onnx.ModelProto, spec: StageSpec) -> None:
                         and have[i].dim_value != want:
                     raise ExportError(f"{spec.name}: {side} {t.name} dim {i} is "
                                       f"{have[i].dim_value}, the table says {want}")
-            tt.shape.Clear()
-            for want in t.shape:
-                d = tt.shape.dim.add()
-                if isinstance(want, int):
-                    d.dim_value = want
-                else:
-                    d.dim_param = want
+            # ints -> dim_value, symbols ("T") -> dim_param
+            tt.shape.CopyFrom(onnx.helper.make_tensor_type_proto(tt.elem_type, t.shape)
+                              .tensor_type.shape)
 
 
 def export_graph(module: torch.nn.Module, spec: StageSpec, feeds: dict[str, np.ndarray],
