@@ -38,8 +38,7 @@ from quantize.precision import (MIXES, RECIPES, CheckpointBlocks, PrecisionError
                                 parse_precision, quantize_stage, recipe_for)
 from quantize.stage_set import StageSet
 
-Variant = dict[str, tuple[Precision, Recipe | None]]     # stage -> (precision, recipe or None
-                                                          # for the table's)
+Variant = dict[str, tuple[Precision, Recipe | None]]  # stage -> (precision, recipe; None: table's)
 
 
 def variants() -> dict[str, Variant]:

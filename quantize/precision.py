@@ -256,22 +256,14 @@ class QuantContext:
 
 # ----------------------------------------------------------------------------- helpers
 
-def _initializer_names(model: onnx.ModelProto) -> set[str]:
-    return {t.name for t in model.graph.initializer}
-
-
 def _nodes_with_weights(model: onnx.ModelProto, op_types: Iterable[str],
                         patterns: Iterable[str]) -> list[str]:
     """Names of nodes of op_types whose constant weight input matches a regex in patterns,
     or is a checkpoint blocks' residual matrix (exact at fp32: no pass takes it)."""
     pats = [re.compile(p) for p in (*patterns, NATIVE_OFFSETS)]
-    inits = _initializer_names(model)
-    out = []
-    for n in model.graph.node:
-        if n.op_type in op_types and any(
-                i in inits and any(p.fullmatch(i) for p in pats) for i in n.input):
-            out.append(n.name)
-    return out
+    inits = {t.name for t in model.graph.initializer}
+    return [n.name for n in model.graph.node if n.op_type in op_types
+            and any(i in inits and any(p.fullmatch(i) for p in pats) for i in n.input)]
 
 
 def float_weights(model: onnx.ModelProto) -> list[str]:
@@ -482,10 +474,8 @@ RECIPES: dict[tuple[str, Precision], Recipe] = {
     # +1.0%; dynamic int8 MatMulInteger +16%: per-tensor activation scales meet SmolLM2's
     # outlier channels).
     ("backbone", INT8): Recipe((INT8_WO,)),
-    # int4: 4-bit, K permuted, blocks of 32; the down projections (a quarter of the weights,
-    # the most sensitive) stay 8-bit.
-    # The checkpoint's own Q4_1 blocks first (SmolLM2: every matmul weight, exact); what
-    # has none is RTN int4 with K permuted, the down projections 8-bit.
+    # int4 (see the module docstring): the down projections, a quarter of the weights and
+    # the most sensitive, stay 8-bit.
     ("backbone", INT4): Recipe((CheckpointBlocks(), replace(INT4_WO, exclude=(DOWN_PROJ,)),
                                 INT8_WO)),
     ("plan_heads", INT8): Recipe((INT8_WO,)),

@@ -105,10 +105,8 @@ class Workdir:
         folder.mkdir(parents=True, exist_ok=True)
         return folder / file
 
-    def save_report(self, report: dict) -> Path:
-        path = self.root / REPORT
-        path.write_text(json.dumps(jsonable(report), indent=2) + "\n")
-        return path
+    def save_report(self, report: dict) -> None:
+        (self.root / REPORT).write_text(json.dumps(jsonable(report), indent=2) + "\n")
 
     def close(self) -> None:
         shutil.rmtree(self.scratch, ignore_errors=True)
