@@ -44,8 +44,7 @@ def teacher_forced_accuracy(model: DSDrive, data: Dataset, bos_id: int, idx: np.
     """Share of teacher tokens (EOS included) that are the full-vocabulary argmax, with the
     repeat penalty applied as the decoder would after a correct prefix."""
     table = model.llm_model.embed_tokens.weight
-    V = table.shape[0]
-    every = torch.arange(V)
+    every = torch.arange(table.shape[0])
     right = total = 0
     p = model.cfg.reasoning.repeat_penalty
     for c in np.unique(data.context_len[idx]):
@@ -55,8 +54,7 @@ def teacher_forced_accuracy(model: DSDrive, data: Dataset, bos_id: int, idx: np.
             x, valid = answer_inputs(model, b, bos_id)
             hid = model.reasoning_head(x)[:, b.context_len:]
             logits = hid @ table.T                                         # [B, A, V]
-            seen = seen_before(b.answer, every)
-            logits = penalised(logits, seen, p)
+            logits = penalised(logits, seen_before(b.answer, every), p)
             hit = (logits.argmax(-1) == b.answer) & valid
             right += int(hit.sum())
             total += int(valid.sum())

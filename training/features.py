@@ -139,13 +139,10 @@ class _LazyDrive:
     def __len__(self) -> int:
         return self.n
 
-    def __getitem__(self, i: int) -> _LazyFrame:
+    def __getitem__(self, i: int) -> _LazyFrame:    # IndexError past the end ends iteration
         if not 0 <= i < self.n:
             raise IndexError(i)
         return _LazyFrame(self.src, i)
-
-    def __iter__(self):
-        return (_LazyFrame(self.src, i) for i in range(self.n))
 
 
 def read_drive(spec: DriveSpec, tick_hz: float = 10.0) -> tuple[list[Frame], np.ndarray]:
@@ -289,8 +286,7 @@ def load_samples(model: DSDrive, tokenizer, drives: list[DriveSpec], cache: Path
                  status: Callable[[str], None] = lambda m: None) -> list[DriveSamples]:
     """Samples of every drive, from the cache when there, else computed and cached."""
     cache.mkdir(parents=True, exist_ok=True)
-    encode = None
-    result = []
+    encode, result = None, []
     for n, spec in enumerate(drives):
         path = cache / f"{spec.tag}.npz"
         if path.is_file():

@@ -100,8 +100,7 @@ def answer_inputs(model: DSDrive, batch: Batch, bos_id: int) -> tuple[torch.Tens
     a = batch.answer
     valid = a >= 0
     prev = torch.cat([torch.full_like(a[:, :1], bos_id), a[:, :-1].clamp(min=0)], 1)
-    x = torch.cat([batch.context, emb(prev).detach()], 1)
-    return x, valid
+    return torch.cat([batch.context, emb(prev).detach()], 1), valid
 
 
 def penalised(logits: torch.Tensor, seen: torch.Tensor, p: float) -> torch.Tensor:
@@ -115,8 +114,7 @@ def seen_before(answer: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
     """[B, A] ids (-1 pad), [K] candidates -> [B, A, K]: candidate k was generated before
     position t (the penalty set when predicting answer[t])."""
     hit = (answer[:, :, None] == cand[None, None, :]).to(torch.int32)      # [B, A, K]
-    before = hit.cumsum(1) - hit
-    return before > 0
+    return hit.cumsum(1) - hit > 0
 
 
 def losses(model: DSDrive, batch: Batch, cand: torch.Tensor, bos_id: int,

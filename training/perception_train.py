@@ -18,7 +18,7 @@ from typing import Callable
 import torch
 
 from edge.files import AtomicFile, write_atomic
-from training.perception import PerceptionOptions, fit, perception_state
+from training.perception import PerceptionOptions, fit, left_right_ids, perception_state
 from training.perception_data import CacheSpec, build_cache
 
 FORMAT = "dsdrive-edge-perception-v1"
@@ -52,7 +52,7 @@ def train_perception(opts: PerceptionTrainOptions, log: Callable[[str], None] = 
     """Caches, fit, checkpoint at opts.out (+ .json report); returns the report."""
     from edge.config import get_preset
     from edge.model.build import build_model
-    from training.train import check_output, report_path_for
+    from training.train import CHECKPOINT_FORMAT, check_output, report_path_for
     cfg = get_preset(opts.preset)
     check_output(opts.out)
     torch.set_num_threads(opts.threads)
@@ -77,19 +77,16 @@ def train_perception(opts: PerceptionTrainOptions, log: Callable[[str], None] = 
         status(f"step {step}/{total}: loss {losses['total']:.3f} (det {losses['det']:.3f}, "
                f"waypoints {losses['waypoints']:.2f}, probe {losses['probe_waypoints']:.2f})")
 
-    from training.perception import left_right_ids
     from quantize.pipeline import load_tokenizer
     swap = left_right_ids(load_tokenizer(None, cfg))
     heads, report = fit(model, caches["train"], opts.fit, ckpt, caches["holdout"], progress, log,
                         swap)
-    state = perception_state(model)
     from safetensors.torch import save_file
-    from training.train import CHECKPOINT_FORMAT
     meta = {"format": CHECKPOINT_FORMAT, "stage": "perception", "preset": cfg.name,
             "data": f"synthetic seeds {opts.seeds[0]}-{opts.seeds[-1]}, {opts.frames} frames "
                     f"every {opts.stride}", "steps": str(report["steps"])}
     with AtomicFile(opts.out) as tmp:
-        save_file(state, str(tmp.path), metadata=meta)
+        save_file(perception_state(model), str(tmp.path), metadata=meta)
     report = {"format": CHECKPOINT_FORMAT + "-report", "stage": "perception",
               "preset": cfg.name, "train_seeds": list(opts.seeds),
               "holdout_seeds": list(opts.holdout), "frames": opts.frames,

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from edge.config import DEFAULT_PRESET, get_preset
+from edge.files import write_atomic
 from training.bridge import BridgeFitOptions, fill_context, fit_bridge
 from training.end_head import EndFitOptions, end_metrics, end_rows, fit_end_head
 from training.features import cache_dir, load_samples, parse_sources
@@ -244,11 +245,6 @@ def _combined(plan: dict, reason: dict, fit_opts: FitOptions) -> dict:
             "waypoints": plan["waypoints"], "answer": reason["answer"], "end": plan["end"]}
 
 
-def _write_json(path: Path, obj: dict) -> None:
-    from edge.files import write_atomic
-    write_atomic(path, json.dumps(obj, indent=2) + "\n")
-
-
 def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
           status: Callable[[str], None] = lambda m: None, recipe: str | None = None
           ) -> TrainResult:
@@ -269,14 +265,11 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
     log(f"samples: {sum(len(d.frame) for d in train_s)} training, "
         f"{sum(len(d.frame) for d in held_s)} held-out; features {t_features:.0f} s")
 
-    plan_losses, losses, data, held, t_fits = _fit_all(model, tokenizer, cfg, opts, fit_opts,
-                                                       (train_s, held_s), log, status)
-    t_bridge, t_fit = t_fits
+    plan_losses, losses, data, held, (t_bridge, t_fit) = _fit_all(
+        model, tokenizer, cfg, opts, fit_opts, (train_s, held_s), log, status)
     t0 = time.perf_counter()
     end_report = refit_end(model, cfg, opts.end, train_s, held_s, log, status)
     t_end = time.perf_counter() - t0
-    last10 = _last10(losses)
-    plan_last10 = _last10(plan_losses)
 
     t0 = time.perf_counter()
     heldout = _heldout_metrics(model, held, tokenizer, opts.answers)
@@ -297,7 +290,7 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
         "planning_steps": len(plan_losses),
         "end_fit": asdict(opts.end) if opts.end else None,
         "loss": {"first": _combined(plan_losses[0], losses[0], fit_opts),
-                 "last10_mean": _combined(plan_last10, last10, fit_opts)},
+                 "last10_mean": _combined(_last10(plan_losses), _last10(losses), fit_opts)},
         "heldout": heldout, "weights": meta,
         "seconds": {"features": t_features, "fit_planning": t_bridge, "fit": t_fit,
                     "fit_end": t_end,
@@ -305,7 +298,7 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
                     "total": time.perf_counter() - t_all},
     }
     rep = report_path_for(Path(opts.out))
-    _write_json(rep, report)
+    write_atomic(rep, json.dumps(report, indent=2) + "\n")
     return TrainResult(Path(opts.out), rep, report, losses)
 
 
