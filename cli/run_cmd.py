@@ -8,6 +8,7 @@ SIGPIPE stays ignored (Python's default), so a closed pipe is an EPIPE error, no
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 from cli.args import count
@@ -56,7 +57,5 @@ def run_main(args) -> int:
 
 
 def _stderr(text: str) -> None:
-    try:
+    with contextlib.suppress(OSError):
         print(text, file=sys.stderr, flush=True)
-    except OSError:
-        pass

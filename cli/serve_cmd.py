@@ -6,6 +6,7 @@ Exit codes: 0 after SIGINT / SIGTERM (in-flight requests finish, the summary pri
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sys
@@ -35,10 +36,8 @@ def _err(msg: str) -> int:
 
 def _say(msg: str) -> None:
     """A status line; a closed stdout (the pipe's reader gone) never fails a request."""
-    try:
+    with contextlib.suppress(OSError, ValueError):
         print(msg, flush=True)
-    except (OSError, ValueError):
-        pass
 
 
 def serve_main(args) -> int:
@@ -84,8 +83,6 @@ def serve_main(args) -> int:
     server.stop(grace=10.0).wait()            # in-flight requests finish
     print(json.dumps({"sessions": driver.summaries, "log_lines_dropped": dropped[0]}), flush=True)
     if log_f:
-        try:
+        with contextlib.suppress(OSError):
             log_f.close()
-        except OSError:
-            pass
     return 0

@@ -4,6 +4,7 @@ pipe cannot crash (`Out`), the live status line (`StatusLine`), the per-tick JSO
 may stop the controls: a failed write is counted, never raised into the loop."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -23,10 +24,9 @@ class Out:
         self.lost: str | None = None
 
     def isatty(self) -> bool:
-        try:
+        with contextlib.suppress(AttributeError, ValueError, OSError):
             return self.stream.isatty()
-        except (AttributeError, ValueError, OSError):
-            return False
+        return False
 
     def write(self, text: str) -> None:
         if self.lost is not None:
@@ -43,25 +43,20 @@ class Out:
 
     def say(self, text: str) -> None:
         """A line that must be seen: on stdout, or on stderr once stdout is lost."""
-        try:
+        with contextlib.suppress(OSError):
             self.write(text + "\n")
-        except OSError:
-            pass
         if self.lost is not None:
-            try:
+            with contextlib.suppress(OSError):
                 print(text, file=sys.stderr, flush=True)
-            except OSError:
-                pass
 
     def _lose(self, e: OSError) -> None:
         self.lost = f"{type(e).__name__}: {e}"
-        try:                            # the buffered rest would fail again at exit
+        # the buffered rest would fail again at exit
+        with contextlib.suppress(AttributeError, ValueError, OSError):
             fd = self.stream.fileno()
             null = os.open(os.devnull, os.O_WRONLY)
             os.dup2(null, fd)
             os.close(null)
-        except (AttributeError, ValueError, OSError):
-            pass
 
 
 class StatusLine:
@@ -149,17 +144,13 @@ class JsonLog:
         self._good += len(line)
 
     def _cut_back(self) -> None:
-        try:
+        with contextlib.suppress(OSError):      # a pipe, a device: nothing to cut
             self.f.truncate(self._good)
             self.f.seek(self._good)
-        except OSError:                 # a pipe, a device: nothing to cut
-            pass
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(OSError):
             self.f.close()
-        except OSError:
-            pass
 
 
 def _write_all(f, data: bytes) -> None:

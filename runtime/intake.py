@@ -9,6 +9,7 @@ restarted: the intake adopts the new timeline and the planner starts a fresh his
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Callable, Iterable
 
 from edge.sensors import Frame, FrameError, TimestampOrderError, validate
@@ -60,11 +61,9 @@ class FrameIntake:
         except Exception as e:                     # StopIteration included: seen at tick 0
             self._primed = (None, e)
             return True
-        try:
+        with contextlib.suppress(Exception):       # a bad first frame is tick 0's fault
             validate(self._primed[0])
             warm(self._primed[0])
-        except Exception:
-            pass                                   # a bad first frame is tick 0's fault
         return True
 
     def take(self, wait_until: float, plan_s: float) -> FrameResult:

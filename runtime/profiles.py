@@ -32,6 +32,7 @@ Schema (version 1): see `profiles/orin.toml` for a commented example.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import tomllib
@@ -339,13 +340,11 @@ def isa_class(flags: set[str], machine: str) -> str:
 
 def cpu_flags() -> set[str]:
     """This host's CPU flags (the first 'flags' line of /proc/cpuinfo; empty elsewhere)."""
-    try:
+    with contextlib.suppress(OSError):
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
             for line in f:
                 if line.startswith(("flags", "Features")):
                     return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
     return set()
 
 

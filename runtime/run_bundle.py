@@ -11,6 +11,7 @@ closes (`| head`) or fills is a counted warning in the summary, and the loop goe
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 from runtime.console import JsonLog, Out, SignalStop, StatusLine
@@ -106,7 +107,5 @@ def _ticks(req: RunRequest, loop, profile, status: StatusLine, out: Out, note) -
 
 
 def _end(status: StatusLine) -> None:
-    try:
+    with contextlib.suppress(OSError):
         status.end()
-    except OSError:
-        pass
