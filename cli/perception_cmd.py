@@ -6,9 +6,9 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from cli.args import MAX_FRAMES, MAX_STEPS
+
 MAX_SEEDS = 10_000
-MAX_FRAMES = 100_000
-MAX_STEPS = 10_000_000
 
 
 def _fail(msg: str, code: int = 2) -> int:

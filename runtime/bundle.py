@@ -428,11 +428,7 @@ def _external_data(root: Path, real_root: Path, onnx_path: Path, files: dict[str
     except ValueError as e:
         raise BundleError(f"{onnx_path}: not a readable ONNX model ({e})") from None
     hashed = {p.resolve().relative_to(real_root).as_posix() for p in files.values()}
-    seen = set()
-    for loc in locations:
-        if loc in seen:
-            continue
-        seen.add(loc)
+    for loc in dict.fromkeys(locations):
         path = safe_path(root, real_root, loc, f"{onnx_path.name} external data",
                          base=onnx_path.parent)
         key = path.resolve().relative_to(real_root).as_posix()

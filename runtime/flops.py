@@ -40,6 +40,8 @@ initializers carry dims but no data, so memory stays near the graph's own size.
 """
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 import os
 from dataclasses import dataclass, field
@@ -105,9 +107,7 @@ def _bits_table() -> dict[int, int]:
 
 def _nbytes(dims: Sequence[int], elem_type: int, bits: Mapping[int, int]) -> int | None:
     b = bits.get(elem_type)
-    if b is None:
-        return None
-    return (math.prod(dims) * b + 7) // 8
+    return None if b is None else (math.prod(dims) * b + 7) // 8
 
 
 def tensor_nbytes(t) -> int:
@@ -227,30 +227,24 @@ def _missing(model, shapes) -> bool:
                for n in model.graph.node for o in n.output)
 
 
-_SYMBOLIC: list = []
-
-
+@functools.cache
 def _ort_symbolic_shape_inference():
     """onnxruntime's SymbolicShapeInference class, or None.
 
     Loaded from its file, not as `onnxruntime.tools.symbolic_shape_infer`: the package
     `onnxruntime.tools` imports torch when torch is installed, and the runtime path must
-    not import torch.
+    not import torch. Loaded once (a None is kept too).
     """
-    if not _SYMBOLIC:
-        cls = None
-        try:
-            import importlib.util
-            spec = importlib.util.find_spec("onnxruntime")
-            path = os.path.join(os.path.dirname(spec.origin), "tools", "symbolic_shape_infer.py")
-            mspec = importlib.util.spec_from_file_location("_dsdrive_ort_symbolic_shape_infer", path)
-            mod = importlib.util.module_from_spec(mspec)
-            mspec.loader.exec_module(mod)
-            cls = mod.SymbolicShapeInference
-        except Exception:                                    # noqa: BLE001 - absent or broken
-            cls = None
-        _SYMBOLIC.append(cls)
-    return _SYMBOLIC[0]
+    try:
+        import importlib.util
+        spec = importlib.util.find_spec("onnxruntime")
+        path = os.path.join(os.path.dirname(spec.origin), "tools", "symbolic_shape_infer.py")
+        mspec = importlib.util.spec_from_file_location("_dsdrive_ort_symbolic_shape_infer", path)
+        mod = importlib.util.module_from_spec(mspec)
+        mspec.loader.exec_module(mod)
+        return mod.SymbolicShapeInference
+    except Exception:                                        # noqa: BLE001 - absent or broken
+        return None
 
 
 def _mha_outputs(sk, shapes) -> bool:
@@ -413,10 +407,8 @@ def _matmul_nbits(node, c: _Ctx):
 def _kv_len(c: _Ctx, node, present_out: int, key_in: int, past_in: int | None, seq_axis_4d: int = 2):
     """Key/value sequence length: present_key's if known, else key's (+ past_key's)."""
     if len(node.output) > present_out and node.output[present_out]:
-        try:
+        with contextlib.suppress(_Unknown):
             return c.shape(node.output[present_out])[seq_axis_4d]
-        except _Unknown:
-            pass
     sk = c.shape(node.input[key_in])
     kv = sk[1] if len(sk) in (3, 5) else sk[2]          # [B,S,D] or packed [B,S,N,3,H]; else [B,N,S,H]
     if past_in is not None and _has(node, past_in):

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Iterable
 
 import numpy as np
@@ -193,7 +193,6 @@ class Loop:
         self.actuation.reset()
         self._started = True
         self._t0 = self._slot = self.clock()
-        self.summary.baseline_rss_mb = after
         return StartReport(need, before, after, self.budget_mb, warm_s,
                            {k: self.costs.predict(k) * 1e3 for k in STEP_KINDS}, first_frame)
 
@@ -342,7 +341,6 @@ def history_at(history: HistoryConfig, tick_hz: float) -> HistoryConfig:
     """The model's history rules at another tick rate, the same in seconds: the LLM sees
     a frame every stride / 10 Hz = 0.4 s (every 2nd frame at 5 Hz) and a history holds
     max_frames / 10 Hz = 40 s. The heads were trained on those spacings."""
-    from dataclasses import replace
     if abs(tick_hz - MODEL_HZ) < 1e-9:
         return history
     scale = tick_hz / MODEL_HZ
@@ -358,7 +356,6 @@ def build_loop(bundle, profile, stages, source: Iterable[Frame], tokenizer,
     object with that interface), a frame source and the bundle's tokenizer. `run`,
     `profile` and bench/compare.py build theirs here, so they cannot drift apart. The
     history follows the profile's tick rate (history_at) unless the options give one."""
-    from dataclasses import replace
     if options.history is None:
         options = replace(options, history=history_at(bundle.config.history, profile.loop.tick_hz))
     return Loop(stages, source, profile, cfg=bundle.config, tokenizer=tokenizer,

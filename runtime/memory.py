@@ -79,9 +79,7 @@ class RssTracker:
 
     def __init__(self, sample=rss_mb):
         self.sample = sample
-        self.baseline_mb = 0.0
-        self.peak_mb = 0.0
-        self.last_mb = 0.0
+        self.baseline_mb = self.peak_mb = self.last_mb = 0.0
 
     def start(self) -> float:
         self.baseline_mb = self.peak_mb = self.last_mb = self.sample()

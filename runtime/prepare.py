@@ -47,12 +47,9 @@ def prepare(profile_name: str, bundle_arg: str | None, source_spec: str,
     from runtime.bundle import BundleError, load_bundle
     from runtime.profiles import AUTO, ProfileError, auto_profile, load_profile
     from runtime.stages import BundleStages, golden_check
-    why = None
     try:
-        if profile_name == AUTO:
-            profile, why = auto_profile()
-        else:
-            profile = load_profile(profile_name)
+        profile, why = (auto_profile() if profile_name == AUTO
+                        else (load_profile(profile_name), None))
     except ProfileError as e:
         raise SetupError(str(e)) from None
     if not bundle_arg and not bundle_dir.exists():
@@ -109,9 +106,7 @@ def address_space_problem(bundle_dir: Path) -> str | None:
     import resource
     soft = resource.getrlimit(resource.RLIMIT_AS)[0]
     files = bundle_files_mb(bundle_dir)
-    if soft == resource.RLIM_INFINITY or files is None:
-        return None
-    if soft / 2**20 >= need_mb(files):
+    if soft == resource.RLIM_INFINITY or files is None or soft / 2**20 >= need_mb(files):
         return None
     return memory_line(bundle_dir)
 

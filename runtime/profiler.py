@@ -117,9 +117,8 @@ def stage_rows(collector: Collector, costs: dict[str, GraphCost], profile: Profi
         row = {"calls": ring.seen if ring is not None else 0, "ms": summarize(times, PS)}
         cost = costs.get(stage)
         if cost is not None:
-            row["flops"] = cost.flops
-            row["bytes_moved"] = cost.bytes_moved
-            row["weight_bytes"] = cost.weight_bytes
+            row.update(flops=cost.flops, bytes_moved=cost.bytes_moved,
+                       weight_bytes=cost.weight_bytes)
             if times.size:
                 row["achieved_on_host"] = achieved(cost, float(np.median(times)),
                                                    profile.device, profile.projection)
@@ -255,24 +254,21 @@ def write_plots(report: dict, collector: Collector, prefix: str) -> list[str]:
     lat = collector.planning_ms.values()          # ms, the measured ticks (the ring's window)
     if lat.size == 0:
         return []
-    paths = []
+
+    def save(fig, suffix: str) -> str:
+        fig.tight_layout()
+        fig.savefig(prefix + suffix)
+        plt.close(fig)
+        return prefix + suffix
+
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.hist(lat, bins=min(60, max(10, lat.size // 5)))
-    ax.set_xlabel("planning latency, ms (slot to control)")
-    ax.set_ylabel("ticks")
-    ax.set_title(f"{report['profile']}: planning latency on this host")
-    fig.tight_layout()
-    fig.savefig(prefix + ".hist.png")
-    paths.append(prefix + ".hist.png")
-    plt.close(fig)
+    ax.set(xlabel="planning latency, ms (slot to control)", ylabel="ticks",
+           title=f"{report['profile']}: planning latency on this host")
+    paths = [save(fig, ".hist.png")]
     fig, ax = plt.subplots(figsize=(9, 3.5))
     ax.plot(lat, lw=0.8)
     ax.axhline(report["targets"][0]["limit"], color="r", lw=0.8, ls="--", label="deadline p99")
-    ax.set_xlabel("tick")
-    ax.set_ylabel("ms")
+    ax.set(xlabel="tick", ylabel="ms")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(prefix + ".timeline.png")
-    paths.append(prefix + ".timeline.png")
-    plt.close(fig)
-    return paths
+    return paths + [save(fig, ".timeline.png")]

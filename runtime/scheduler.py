@@ -4,8 +4,9 @@ decisions over (clock, measured costs, state).
 Planning owns the start of every tick. Reasoning steps (one prefill, then one token per
 decode step) run only in the slack after planning: a step starts only when its predicted
 cost ends it before the next tick's planning must start. The prediction is a high
-percentile (by default the maximum) of recently measured step times, inflated by a relative margin plus a fixed
-margin, so a step measured once at 8 ms is not tried with 8.5 ms left.
+percentile (by default the maximum) of recently measured step times, inflated by a
+relative margin plus a fixed margin, so a step measured once at 8 ms is not tried with
+8.5 ms left.
 
 The same CostModel, over the kind PLAN (frame to published control), says how long a tick
 may wait for a frame that has not arrived (`frame_wait_until`).
@@ -54,9 +55,6 @@ class CostModel:
             self._ring[kind][0] = seconds
             self._seeded[kind] = True
 
-    def samples(self, kind: str) -> int:
-        return self._count[kind]
-
     def predict(self, kind: str) -> float:
         """Predicted cost of one step (s): inf until the kind has been measured once."""
         n = min(self._count[kind], len(self._ring[kind])) or int(self._seeded[kind])
@@ -94,8 +92,6 @@ class Decision:
     run: bool
     step: ReasonPhase | None        # the step to run (PREFILL, DECODE) or None
     reason: str                     # why, one line
-    predicted_s: float = 0.0
-    slack_s: float = 0.0
 
 
 def decide(now_s: float, next_plan_at_s: float, costs: CostModel,
@@ -113,9 +109,8 @@ def decide(now_s: float, next_plan_at_s: float, costs: CostModel,
     slack = next_plan_at_s - now_s
     cost = costs.predict(kind)
     if cost == math.inf:
-        return Decision(False, kind, f"{kind} cost not measured yet", cost, slack)
+        return Decision(False, kind, f"{kind} cost not measured yet")
     if now_s + cost <= next_plan_at_s:
-        return Decision(True, kind, f"{kind} fits: {cost * 1e3:.1f} ms of {slack * 1e3:.1f} ms",
-                        cost, slack)
-    return Decision(False, kind, f"{kind} needs {cost * 1e3:.1f} ms, {max(slack, 0) * 1e3:.1f} ms left",
-                    cost, slack)
+        return Decision(True, kind, f"{kind} fits: {cost * 1e3:.1f} ms of {slack * 1e3:.1f} ms")
+    return Decision(False, kind, f"{kind} needs {cost * 1e3:.1f} ms, "
+                                 f"{max(slack, 0) * 1e3:.1f} ms left")

@@ -22,6 +22,7 @@ go on. A session past the memory budget's count is refused at start.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -184,8 +185,6 @@ class _Pending:
         f, self.frame = self.frame, None
         return f
 
-    next_frame = __next__
-
 
 class SessionLoop:
     """One session's loop over the shared stages: one tick a drive request."""
@@ -337,12 +336,10 @@ def start(driver, host: str, port: int, workers: int = 8):
     health service, its bound port). RuntimeError when it cannot bind."""
     from carla_driver_interface.server import build_server
     server, bound = build_server(driver, port=port, host=host, max_workers=workers)
-    try:
+    with contextlib.suppress(ImportError):      # without it the contract's get_version answers
         from grpc_health.v1 import health, health_pb2, health_pb2_grpc
         status = health.HealthServicer()
         status.set("", health_pb2.HealthCheckResponse.SERVING)
         health_pb2_grpc.add_HealthServicer_to_server(status, server)
-    except ImportError:
-        pass                                    # the contract's get_version still answers
     server.start()
     return server, bound

@@ -20,7 +20,7 @@ class Summary(TickStats):
         self.observer_faults = 0                # observer calls that raised (log, status line)
         self.observer_errors: dict[str, str] = {}   # observer -> its first error (one line)
         self.stopped_by: str | None = None      # why run() stopped early (SIGTERM, SIGINT)
-        self.peak_rss_mb = self.rss_growth_mb = self.baseline_rss_mb = 0.0   # RssTracker's
+        self.peak_rss_mb = self.rss_growth_mb = 0.0   # RssTracker's
         self.wall_s = 0.0
 
     def add(self, rec) -> None:
@@ -64,7 +64,8 @@ class Summary(TickStats):
         f = lambda x: "-" if x is None else f"{x:.1f}"
         tps = self.tokens_per_s
         at = self._answer_ticks()
-        return self._stop_lines() + [
+        stop = [f"stopped by {self.stopped_by} after {self.ticks} ticks"] if self.stopped_by else []
+        return stop + [
             f"ticks {self.ticks} ({self.wall_s:.1f} s): planned {self.planned}, held {self.held}, "
             f"safe stop {self.safe_stops}; deadline misses {self.misses}",
             f"planning ms (slot to control): p50 {f(p['p50'])}  p99 {f(p['p99'])}  max {f(p['max'])}",
@@ -76,9 +77,6 @@ class Summary(TickStats):
             f"resident memory: peak {self.peak_rss_mb:.0f} MB, growth {self.rss_growth_mb:+.1f} MB "
             f"after warm-up",
         ] + self._observer_lines()
-
-    def _stop_lines(self) -> list[str]:
-        return [f"stopped by {self.stopped_by} after {self.ticks} ticks"] if self.stopped_by else []
 
     def _observer_lines(self) -> list[str]:
         """Warnings: observers (the log, the status line) that failed; the controls went on."""

@@ -100,9 +100,7 @@ class FaultyStages:
             nan = nan or f.kind == "nan"
         out = getattr(self.inner, method)(*args)
         if nan:
-            first = out[0] if isinstance(out, tuple) else out
-            first = np.array(first, dtype=np.float32)
-            first.fill(np.nan)
+            first = np.full(np.shape(out[0] if isinstance(out, tuple) else out), np.nan, np.float32)
             out = (first,) + tuple(out[1:]) if isinstance(out, tuple) else first
         return out
 

@@ -4,8 +4,8 @@ Output: one JSON object `{"traceEvents": [...], "displayTimeUnit": "ms"}`. Event
 streamed to the file as they come (a 64 KiB write buffer is all that is held in memory),
 so a long run costs disk, not RAM; `max_events` caps the disk too: past it, events are
 counted and dropped, and `close()` records how many were lost in the top-level
-`otherData` object. The file is valid JSON
-only after `close()` (use the writer as a context manager).
+`otherData` object. The file is valid JSON only after `close()` (use the writer as a
+context manager).
 
 Times: callers pass seconds on the loop's clock (`time.perf_counter()` by default);
 events carry microseconds since `origin_s` (the writer's creation time unless given), as
@@ -18,6 +18,7 @@ instants, the resident set as a counter.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -131,14 +132,8 @@ class TraceWriter:
             f.write(f'\n],"displayTimeUnit":"ms","otherData":{other}}}\n')
             f.flush()
         finally:
-            try:
+            with contextlib.suppress(OSError):  # the same failure the flush above raised
                 f.close()
-            except OSError:             # the same failure the flush above raised
-                pass
-
-    @property
-    def closed(self) -> bool:
-        return self._f is None
 
     def __enter__(self) -> "TraceWriter":
         return self

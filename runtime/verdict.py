@@ -177,10 +177,8 @@ def achieved(cost: GraphCost, time_ms: float, device: Device, projection: Projec
     if time_ms <= 0:
         raise ValueError(f"time_ms must be > 0, got {time_ms}")
     t = time_ms * 1e-3
-    at_peak = 0.0
-    for p, f in cost.flops_by_precision.items():
-        engine = projection.int4_compute if p == "int4" else p
-        at_peak += f / device.peak_ops_per_s(engine)
+    at_peak = sum(f / device.peak_ops_per_s(projection.int4_compute if p == "int4" else p)
+                  for p, f in cost.flops_by_precision.items())
     return {"flops_per_s": cost.flops / t, "bytes_per_s": cost.bytes_moved / t,
             "compute_use": at_peak / t,
             "bandwidth_use": cost.bytes_moved / (device.bandwidth_gbs * 1e9) / t}
