@@ -10,6 +10,8 @@ import json
 import numpy as np
 import pytest
 
+from cli.main import main
+
 pytest.importorskip("openvino")
 
 BROKEN = "simulated: this OpenVINO cannot compile the graph"
@@ -26,7 +28,6 @@ def broken_openvino(monkeypatch):
 
 
 def test_quantize_keeps_onnxruntime_where_openvino_fails(tmp_path, capsys, broken_openvino):
-    from cli.main import main
     out = tmp_path / "tiny"
     rc = main(["quantize", "--preset", "tiny", "--target", "x86-cpu", "--out", str(out),
                "--eval-instructions", "1", "--eval-frames", "2", "--calib-frames", "2"])
@@ -45,7 +46,6 @@ def test_quantize_keeps_onnxruntime_where_openvino_fails(tmp_path, capsys, broke
 
 
 def test_a_fixed_openvino_stage_that_fails_is_an_error(tmp_path, capsys, broken_openvino):
-    from cli.main import main
     out = tmp_path / "tiny"
     rc = main(["quantize", "--preset", "tiny", "--target", "x86-cpu", "--out", str(out),
                "--backend", "encoder=openvino", "--eval-instructions", "1", "--eval-frames",
@@ -71,7 +71,6 @@ def test_an_encoder_too_far_off_at_bf16_is_rebuilt_at_f32(tmp_path, monkeypatch)
     BF16 EPYC), quantize builds it again at f32 instead of dropping OpenVINO, and the
     target record says why bf16 was refused. Here the CPU's BF16 and the first accuracy
     are simulated, so the test runs on every host."""
-    from cli.main import main
     from quantize import target
     from runtime import ov_backend
     monkeypatch.setattr(ov_backend, "bf16_supported", lambda: True)

@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from edge.config import TINY, with_overrides
+from edge.contract import stage_specs
 from runtime.bundle import BundleError, load_bundle, onnx_external_locations
+from runtime.profiles import load_profile
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
@@ -50,7 +52,6 @@ def _kv_nodes(prefix, shape, hd):
 
 
 def stage_graphs(cfg=CFG, seed=0):
-    from edge.contract import stage_specs
     specs = stage_specs(cfg)
     rng = np.random.default_rng(seed)
     d, v = cfg.backbone.dim, cfg.backbone.vocab_size
@@ -110,8 +111,6 @@ def byte_tokenizer():
 
 def golden_for(graphs, cfg=CFG, seed=1):
     import onnxruntime as ort
-
-    from edge.contract import stage_specs
     rng = np.random.default_rng(seed)
     out = {}
     for name, spec in stage_specs(cfg).items():
@@ -190,7 +189,6 @@ def test_external_locations_match_onnx(bundle_dir):
 
 def test_stages_run_and_golden_check(bundle_dir):
     from runtime.kvcache import KVCache
-    from runtime.profiles import load_profile
     from runtime.stages import BundleStages, golden_check
     b = load_bundle(bundle_dir)
     st = BundleStages(b, load_profile("cpu-2core"))
@@ -207,7 +205,6 @@ def test_stages_run_and_golden_check(bundle_dir):
 
 
 def test_golden_mismatch_names_the_stage(bundle_dir):
-    from runtime.profiles import load_profile
     from runtime.stages import BundleStages, golden_check
     g = dict(np.load(bundle_dir / "golden.npz"))
     g["plan_heads.out.waypoints"] = g["plan_heads.out.waypoints"] + 0.5
@@ -315,7 +312,6 @@ def test_external_data_not_hashed(bundle_dir):
 
 def _graph_wider(d: Path, _=None) -> None:
     """plan_heads.onnx whose input is 1 wider than the manifest (and design) say."""
-    from edge.contract import stage_specs
     spec = stage_specs(CFG)["plan_heads"]
     w = CFG.backbone.dim + 1
     bad = dataclasses.replace(spec, inputs=(dataclasses.replace(spec.inputs[0], shape=(1, w)),))
@@ -329,7 +325,6 @@ def _graph_wider(d: Path, _=None) -> None:
 
 
 def test_graph_disagrees_with_manifest(bundle_dir):
-    from runtime.profiles import load_profile
     from runtime.stages import BundleStages
     _graph_wider(bundle_dir)
     b = load_bundle(bundle_dir)

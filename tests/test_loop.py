@@ -14,6 +14,7 @@ import json
 import numpy as np
 import pytest
 
+from cli.main import main
 from edge.config import TINY, HistoryConfig, with_overrides
 from edge.control import SAFE_STOP
 from edge.history import History
@@ -410,7 +411,6 @@ def fast_profile(tmp_path, **loop) -> str:
 
 
 def test_run_cli_logs_every_tick(bundle, tmp_path, capsys):
-    from cli.main import main
     log = tmp_path / "ticks.jsonl"
     rc = main(["run", "--profile", fast_profile(tmp_path), "--bundle", str(bundle),
                "--ticks", "4", "--log", str(log)])
@@ -424,14 +424,12 @@ def test_run_cli_logs_every_tick(bundle, tmp_path, capsys):
 
 
 def test_run_cli_missing_default_bundle_says_how_to_build_it(capsys):
-    from cli.main import main
     assert main(["run", "--profile", "cpu-2core", "--ticks", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "dsdrive-edge quantize" in err
 
 
 def test_run_cli_refuses_a_budget_too_small(bundle, tmp_path, capsys):
-    from cli.main import main
     rc = main(["run", "--profile", fast_profile(tmp_path, memory_budget_mb="20"),
                "--bundle", str(bundle), "--ticks", "1", "--quiet"])
     err = capsys.readouterr().err.strip()
@@ -439,7 +437,6 @@ def test_run_cli_refuses_a_budget_too_small(bundle, tmp_path, capsys):
 
 
 def test_run_cli_bad_profile_and_bad_bundle(tmp_path, capsys):
-    from cli.main import main
     assert main(["run", "--profile", "no-such-device", "--ticks", "1"]) == 2
     (tmp_path / "b").mkdir()
     assert main(["run", "--profile", "cpu-2core", "--bundle", str(tmp_path / "b")]) == 2
@@ -448,7 +445,6 @@ def test_run_cli_bad_profile_and_bad_bundle(tmp_path, capsys):
 
 
 def test_run_cli_on_another_host_says_its_times_are_this_hosts(bundle, capsys):
-    from cli.main import main
     assert main(["run", "--profile", "orin", "--bundle", str(bundle), "--ticks", "2"]) == 0
     out = capsys.readouterr().out
     assert "providers not available here" in out and "CPUExecutionProvider" in out

@@ -17,6 +17,7 @@ survive bf16 rounding).
 from __future__ import annotations
 
 import numpy as np
+import onnx
 import pytest
 import torch
 
@@ -131,7 +132,6 @@ def _feeds(case):
 
 
 def test_the_pillar_graph_has_no_float_index_path(pillar_graph):
-    import onnx
     from quantize.target import float_index_path
     _, path = pillar_graph
     assert float_index_path(onnx.load(str(path))) is None
@@ -139,7 +139,6 @@ def test_the_pillar_graph_has_no_float_index_path(pillar_graph):
 
 def test_a_float_index_path_is_found():
     """The check itself: a graph that floors a float into a scatter's indices is caught."""
-    import onnx
     from onnx import TensorProto, helper
     from quantize.target import float_index_path
     nodes = [helper.make_node("Floor", ["x"], ["f"]),
@@ -190,7 +189,6 @@ def test_pillars_on_openvino_match_pytorch(pillar_graph, case, precision):
 def test_the_encoders_openvino_candidate_has_no_float_index_path(tmp_path):
     """The encoder graph quantize builds for OpenVINO (at bf16 on a BF16 CPU): integer
     cells all the way into the pillar scatters, on whatever host builds it."""
-    import onnx
     from quantize.target import float_index_path, openvino_candidate
     from tests.tiny_stages import tiny_stages
     from quantize.export import export_graph, save_model

@@ -12,6 +12,7 @@ import torch
 from edge.config import TINY, TOKENS_PER_FRAME, VISUAL_TOKENS
 from edge.model.dsdrive import ReferenceAgent, pad_instruction
 from edge.sensors import preprocess
+from world.source import SyntheticSource
 
 VISION = TINY.vision
 
@@ -58,7 +59,6 @@ def test_agent_one_frame(tiny_model, tokenizer, frames):
 
 
 def test_agent_follows_stride_and_is_deterministic(tiny_model, tokenizer):
-    from world.source import SyntheticSource
     runs = []
     for _ in range(2):
         agent = ReferenceAgent(tiny_model, tokenizer, history=NO_END_RESET)
@@ -71,7 +71,6 @@ def test_agent_follows_stride_and_is_deterministic(tiny_model, tokenizer):
 
 def test_newest_frame_only_sees_its_causal_prefix(tiny_model, tokenizer):
     """Transient frames leave no trace: step 6's result does not depend on frames 5's content."""
-    from world.source import SyntheticSource
     src = list(f for _, f in zip(range(8), SyntheticSource(seed=5)))
     a = ReferenceAgent(tiny_model, tokenizer, history=NO_END_RESET)
     ra = [a.step(f) for f in src[:7]]
@@ -102,7 +101,6 @@ def test_smol_one_frame(tokenizer):
     of MODEL_SPEC on one frame."""
     from edge.config import SMOL
     from edge.model.build import build_model, shipped_weights
-    from world.source import SyntheticSource
     model, prov = build_model(SMOL)
     assert prov["backbone"].startswith("gguf:")
     shipped = "perception" in shipped_weights("smol")

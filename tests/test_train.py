@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from cli.main import main
+from world.source import SyntheticSource
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +95,6 @@ def test_train_out_must_be_safetensors(tmp_path, capsys):
 
 
 def test_replay_drive_gives_the_synthetic_targets(tmp_path):
-    from world.source import SyntheticSource
     from world.replay import write_replay
     from training.features import DriveSpec, read_drive
     src = SyntheticSource(seed=2)
@@ -107,7 +107,6 @@ def test_replay_drive_gives_the_synthetic_targets(tmp_path):
 
 
 def test_replay_without_poses_is_refused(tmp_path):
-    from world.source import SyntheticSource
     from world.replay import write_replay
     from training.features import DriveSpec, TrainingDataError, read_drive
     f = SyntheticSource(seed=2).frame_at(0)
@@ -168,7 +167,6 @@ def test_the_onnx_frame_encoder_matches_pytorch(tmp_path, tiny_model, tokenizer)
     """The feature cache's ONNX encoder (the default recipe's path, `encoder_onnx`) is
     exported from a real preprocessed frame and checked against PyTorch."""
     from training.features import _encoder
-    from world.source import SyntheticSource
     frame = SyntheticSource(seed=0).frame_at(0)
     enc = _encoder(tiny_model, tokenizer, frame, tmp_path, True, lambda m: None)
     assert (tmp_path / "encoder" / "encoder.onnx").is_file() and enc is not None
