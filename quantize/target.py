@@ -22,8 +22,12 @@ measurement on this host (edge.targets).
 """
 from __future__ import annotations
 
+import json
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,7 +37,8 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-from edge.contract import Precision, StageSpec
+from edge.contract import (MAX_BACKBONE_T, STAGES, Precision, StageSpec, max_reason_t,
+                           stage_specs)
 from edge.targets import ONNXRUNTIME, OPENVINO, TARGETS
 from quantize.fuse import set_nodes
 from quantize.stage_set import StageSet
@@ -75,7 +80,6 @@ class Candidate:
 
 def parse_backends(spec: str | None, target: str) -> dict[str, str]:
     """'encoder=openvino,reason=onnxruntime' -> {stage: backend}, each one `target` runs."""
-    from edge.contract import STAGES
     if target not in TARGETS:
         raise TargetError(f"unknown target {target!r}; known: {', '.join(TARGETS)}")
     out = {}
@@ -233,7 +237,6 @@ def openvino_candidate(name: str, precision: str, fp32_path: Path, dst: Path,
 
 def max_tokens(cfg, name: str) -> int:
     """The largest token count a stage is called with (1 for fixed-shape stages)."""
-    from edge.contract import MAX_BACKBONE_T, max_reason_t
     return {"backbone": MAX_BACKBONE_T, "reason": max_reason_t(cfg)}.get(name, 1)
 
 
@@ -298,10 +301,6 @@ def resident_added(cfg, spec: StageSpec, cand: Candidate, feeds: dict, max_t: in
                    threads: int, timeout_s: float = 600) -> float:
     """_resident_added in a fresh Python process (`python -m quantize.target`), its
     inputs in a temporary folder: the preset's config, the candidate, the feeds (.npz)."""
-    import json
-    import subprocess
-    import sys
-    import tempfile
     with tempfile.TemporaryDirectory(prefix="dsdrive-resident-") as tmp:
         np.savez(Path(tmp) / "feeds.npz", **feeds)
         job = {"config": cfg.to_dict(), "stage": spec.name, "backend": cand.backend,
@@ -324,9 +323,7 @@ def resident_added(cfg, spec: StageSpec, cand: Candidate, feeds: dict, max_t: in
 
 def _resident_job(folder: str) -> None:
     """The child side of resident_added: prints the MB."""
-    import json
     from edge.config import ModelConfig
-    from edge.contract import stage_specs
     job = json.loads((Path(folder) / "job.json").read_text())
     spec = stage_specs(ModelConfig.from_dict(job["config"]))[job["stage"]]
     with np.load(Path(folder) / "feeds.npz", allow_pickle=False) as z:
@@ -366,12 +363,6 @@ def pick(ms: dict[str, float], mb: dict[str, float] | None = None) -> str:
     return OPENVINO if extra <= MAX_EXTRA_MB else ONNXRUNTIME
 
 
-def _error(outs: list, torch_out: dict[str, np.ndarray], names: list[str]) -> float:
-    """max |candidate - PyTorch| over the stage's outputs."""
-    return max(float(np.abs(np.asarray(o, np.float32) - torch_out[n]).max())
-               for o, n in zip(outs, names))
-
-
 def output_scale(outs: dict[str, np.ndarray]) -> float:
     """max(1, max |out|): the unit the fp32 tolerances are stated in."""
     return max(1.0, max(float(np.abs(v).max()) for v in outs.values()))
@@ -386,7 +377,8 @@ def _accuracy(spec: StageSpec, cands: list[Candidate], feeds: dict[str, np.ndarr
     for c in cands:
         got = _runner(spec, c, threads)(feeds)
         got = [got[n] for n in names] if isinstance(got, dict) else list(got)
-        out[c.backend] = _error(got, torch_out, names)
+        out[c.backend] = max(float(np.abs(np.asarray(o, np.float32) - torch_out[n]).max())
+                             for o, n in zip(got, names))
     return out
 
 
@@ -405,7 +397,6 @@ def _try_openvino(opts, cfg, name: str, s: StageSet, ort: Candidate, dst: Path, 
     """Stage `name`'s OpenVINO candidate, built, run once against PyTorch and (unless
     --backend fixes it) timed against onnxruntime's; None where it has none or loses.
     Raises whatever the optional backend raises."""
-    from edge.contract import stage_specs
     spec = stage_specs(cfg)[name]
     prec, feeds, torch_out = s.precisions[name], s.feeds[name], s.torch_outs[name]
     for bf16 in (True, False):
@@ -449,7 +440,6 @@ def choose_backends(opts, cfg, s: StageSet, openvino_path, steps, blocks=None) -
     for a stage, that stage keeps onnxruntime, one warn() line names the stage and the
     reason, and the record's `fallbacks` keeps it. Only a stage that --backend fixes on
     OpenVINO fails the build (TargetError, one line). blocks: openvino_candidate's."""
-    from edge.contract import STAGES
     from runtime.ov_backend import INSTALL, available, first_line
     record = {"name": opts.target, "measured_ms": {}, "resident_mb": {}, "error_vs_pytorch": {},
               "fallbacks": {},
@@ -487,5 +477,4 @@ def choose_backends(opts, cfg, s: StageSet, openvino_path, steps, blocks=None) -
 
 
 if __name__ == "__main__":          # resident_added's child: python -m quantize.target FOLDER
-    import sys
     _resident_job(sys.argv[1])
