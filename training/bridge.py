@@ -43,11 +43,8 @@ class Episode:
 
 
 def episodes(drives: list[DriveSamples]) -> list[Episode]:
-    out = []
-    for d, s in enumerate(drives):
-        for e in np.unique(s.episode):
-            out.append(Episode(d, np.flatnonzero(s.episode == e), s.instructions[int(e)]))
-    return out
+    return [Episode(d, np.flatnonzero(s.episode == e), s.instructions[int(e)])
+            for d, s in enumerate(drives) for e in np.unique(s.episode)]
 
 
 def episode_rows(model: DSDrive, drive: DriveSamples, ep: Episode) -> torch.Tensor:

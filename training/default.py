@@ -39,8 +39,7 @@ RECIPES: dict[str, TrainOptions] = {
 def recipe_key(opts: TrainOptions) -> str:
     """A short hash of what makes the heads: the options (less the output path), the
     feature cache's version and the checkpoint format."""
-    d = asdict(replace(opts, out=Path("-")))
-    d.pop("out")
+    d = {k: v for k, v in asdict(opts).items() if k != "out"}
     text = json.dumps({"train": d, "features": FEATURES_VERSION, "format": CHECKPOINT_FORMAT},
                       sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

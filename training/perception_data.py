@@ -11,6 +11,7 @@ the light, lane, bend, lead car, speed and waypoints.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -137,7 +138,6 @@ class _Rows:
     of the 3.5 GB training cache grew the training's RSS by 2.9 GB)."""
 
     def __init__(self, path: Path):
-        import os
         with open(path, "rb") as f:
             major, _ = np.lib.format.read_magic(f)
             read = (np.lib.format.read_array_header_1_0 if major == 1
@@ -152,7 +152,6 @@ class _Rows:
         return self.shape[0]
 
     def __getitem__(self, rows) -> np.ndarray:
-        import os
         if isinstance(rows, slice):
             rows = np.arange(len(self))[rows]
         rows = np.atleast_1d(np.asarray(rows, np.int64))
@@ -180,9 +179,8 @@ class PerceptionCache:
 def _fill_seed(args) -> None:
     """Worker: render one seed's samples into rows [row0, row0 + samples) of the arrays."""
     root, spec_d, cfg_d, seed, row0 = args
-    from edge.config import ModelConfig as MC
     from world.source import SyntheticSource
-    cfg, spec = MC.from_dict(cfg_d), CacheSpec(**{**spec_d, "seeds": tuple(spec_d["seeds"])})
+    cfg, spec = ModelConfig.from_dict(cfg_d), CacheSpec(**{**spec_d, "seeds": tuple(spec_d["seeds"])})
     arrays = {k: np.load(Path(root) / f"{k}.npy", mmap_mode="r+") for k in FIELDS}
     from edge.tokenizer import Tokenizer
     from edge.weights.gguf_llama import find_smollm2_gguf

@@ -11,9 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from edge.config import DEFAULT_PRESET
+from edge.config import DEFAULT_PRESET, PRESETS, get_preset
+from edge.model.build import WeightSources, default_weights, shipped_weights
 from quantize.pipeline import BuildResult, QuantizeOptions
-from quantize.precision import DEFAULT_SPEC
+from quantize.precision import DEFAULT_SPEC, parse_precision
 
 MAX_FRAMES_ARG = 10_000        # --eval-frames / --eval-instructions / --calib-frames
 
@@ -61,11 +62,8 @@ def out_dir(req: QuantizeRequest) -> Path:
 def resolve(req: QuantizeRequest) -> tuple[QuantizeOptions, bool]:
     """(the pipeline's options, whether the default heads must be trained first).
     RequestError for the preset, precision, weights, backends, counts, --out, --workdir."""
-    from edge.config import PRESETS
-    from edge.model.build import WeightSources
     from edge.targets import host_target
     from quantize.bundle_writer import BundleWriteError, check_out_dir
-    from quantize.precision import parse_precision
     from quantize.target import parse_backends
     from quantize.workdir import check_workdir
     if req.preset not in PRESETS:
@@ -104,8 +102,6 @@ def _with_default_heads(req: QuantizeRequest, opts: QuantizeOptions) -> tuple[Qu
     """With no --weights: --heads seeded leaves the heads at their seeded init; --heads
     trained gives the heads the repository ships for the preset, else its recipe's
     (trained once per home; True when they must be trained now). Else opts unchanged."""
-    from edge.config import get_preset
-    from edge.model.build import default_weights, shipped_weights
     from training.default import RECIPES, default_heads_path, recipe_key, stored_recipe
     if req.weights:
         return opts, False

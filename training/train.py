@@ -293,8 +293,7 @@ def train(opts: TrainOptions, log: Callable[[str], None] = lambda m: None,
                  "last10_mean": _combined(_last10(plan_losses), _last10(losses), fit_opts)},
         "heldout": heldout, "weights": meta,
         "seconds": {"features": t_features, "fit_planning": t_bridge, "fit": t_fit,
-                    "fit_end": t_end,
-                    "eval": t_eval,
+                    "fit_end": t_end, "eval": t_eval,
                     "total": time.perf_counter() - t_all},
     }
     rep = report_path_for(Path(opts.out))
