@@ -13,9 +13,8 @@ from pathlib import Path
 DESCRIPTION = ("Fit the projection llm_proj, the waypoint, end and reasoning heads with "
                "DSDrive's loss (L1 waypoints + CE answer + CE end, teacher-forced) on drives "
                "with ground truth, the vision encoder, Q-Former and backbone frozen (the "
-               "Q-Former's outputs are computed once and cached under "
-               "$DSDRIVE_EDGE_HOME/training). "
-               "Writes a safetensors checkpoint in LMDrive's key names, which "
+               "Q-Former's outputs are computed once and cached under $DSDRIVE_EDGE_HOME/"
+               "training). Writes a safetensors checkpoint in LMDrive's key names, which "
                "`quantize --weights lmdrive=FILE` reads, and FILE.json with held-out metrics.")
 
 

@@ -36,7 +36,6 @@ class Allowance:
     factor: float             # >= 1: the profile's times are held x this for this run
     probe_gflops: float       # this host, now
     reference_gflops: float   # a quiet host of the class
-
     probes_gflops: tuple = ()  # every probe of this run, in order (probe_gflops: the slowest)
 
     def line(self) -> str:

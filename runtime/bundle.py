@@ -382,9 +382,8 @@ class NpzReader:
     def __init__(self, path: Path):
         self.path = path
         with open(path, "rb") as f:
-            head = f.read(4)
-        if head != ZIP_MAGIC:
-            raise ValueError("not a zip archive")
+            if f.read(4) != ZIP_MAGIC:
+                raise ValueError("not a zip archive")
         self.zip = zipfile.ZipFile(path)
 
     def __enter__(self):
@@ -525,10 +524,8 @@ def describe_bundle(bundle: Bundle) -> str:
         lines.append(f"{name:<12}{st.precision:<11}{st.weight_bytes / 2**20:>9.1f}  {io}")
     lines.append(f"total weights {bundle.weight_bytes / 2**20:.1f} MB; token table "
                  f"{bundle.embeddings.dtype} {list(bundle.embeddings.shape)}")
-    for part, src in (m.get("weights") or {}).items():
-        lines.append(f"weights {part}: {src}")
-    for k, v in (m.get("versions") or {}).items():
-        lines.append(f"built with {k} {v}")
+    lines += [f"weights {part}: {src}" for part, src in (m.get("weights") or {}).items()]
+    lines += [f"built with {k} {v}" for k, v in (m.get("versions") or {}).items()]
     acc = _Accuracy(m.get("accuracy") or {}, bundle.root / MANIFEST)
     if acc.has("waypoint_error_m", "all"):
         wp = "waypoint_error_m.all."

@@ -62,10 +62,7 @@ class FrameFeed:
             raise StopIteration
         self.prefetch()
         try:
-            if timeout is not None and timeout <= 0:
-                frame, exc = self._box.get_nowait()
-            else:
-                frame, exc = self._box.get(timeout=timeout)
+            frame, exc = self._box.get(block=timeout is None or timeout > 0, timeout=timeout)
         except queue.Empty:
             raise FrameLate(f"no frame within {max(timeout or 0.0, 0.0) * 1e3:.0f} ms") from None
         self._in_flight = False

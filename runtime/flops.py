@@ -392,9 +392,7 @@ def _conv_transpose(node, c: _Ctx):
     """Each input pixel scatters into (C_out / group) * prod(kernel) outputs."""
     sw = c.shape(node.input[1])
     f = 2 * c.numel(node.input[0]) * math.prod(sw[1:])
-    if _has(node, 2):
-        f += c.numel(node.output[0])
-    return f, _qdq_precision(node, c, 0, 1)
+    return f + (c.numel(node.output[0]) if _has(node, 2) else 0), _qdq_precision(node, c, 0, 1)
 
 
 def _matmul_nbits(node, c: _Ctx):
@@ -582,8 +580,7 @@ class _Tally:
 
     def node(self, i: int, node) -> None:
         label = f"{node.name or f'#{i}'} ({node.op_type})"
-        op = self.per_op.setdefault(node.op_type, {"count": 0, "flops": 0, "weight_bytes": 0,
-                                                   "activation_bytes": 0})
+        op = self.per_op.setdefault(node.op_type, dict.fromkeys(vars(OpCost()), 0))
         op["count"] += 1
         view = node.op_type in _VIEWS or node.op_type in _SHAPE_ONLY
         self.node_count += not view

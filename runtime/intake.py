@@ -51,10 +51,8 @@ class FrameIntake:
         the ticks (they SAFE_STOP as late frames until it delivers). False when no frame
         came in that time."""
         try:
-            if self._feed is not None:
-                self._primed = (self._feed.get(self.first_frame_wait_s), None)
-            else:
-                self._primed = (next(self._frames), None)
+            self._primed = (self._feed.get(self.first_frame_wait_s) if self._feed is not None
+                            else next(self._frames), None)
         except FrameLate:                          # still in flight: a later tick takes it
             self._primed = None
             return False

@@ -43,7 +43,7 @@ from runtime.memory import (MemoryNeed, RssTracker, check_budget, estimate_need,
                             release_free_heap, rss_mb)
 from runtime.reasoning_slot import ReasoningSlot
 from runtime.records import STAGE, SlotResult, StartReport, TickRecord, joined
-from runtime.scheduler import PLAN, STEP_KINDS, CostModel, frame_wait_until, plan_costs
+from runtime.scheduler import PLAN, CostModel, frame_wait_until, plan_costs
 from runtime.summary import Summary
 
 
@@ -174,7 +174,6 @@ class Loop:
         model), fetch the first frame, then hold the resident set to the budget
         (MemoryBudgetError) and start the clock."""
         need = self.memory_need()
-        before = self.memory.sample()
         t0 = self.clock()
         self.intake.prefetch()                     # the first read overlaps the warm-up
         for _ in range(2):
@@ -193,8 +192,7 @@ class Loop:
         self.actuation.reset()
         self._started = True
         self._t0 = self._slot = self.clock()
-        return StartReport(need, before, after, self.budget_mb, warm_s,
-                           {k: self.costs.predict(k) * 1e3 for k in STEP_KINDS}, first_frame)
+        return StartReport(need, after, self.budget_mb, warm_s, first_frame)
 
     # --- one tick -----------------------------------------------------------------------
 

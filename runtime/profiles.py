@@ -374,12 +374,11 @@ def host_matches(profile: Profile, host: HostFingerprint | None = None) -> bool:
 
     Compares the machine architecture, the Jetson marker, the CPU count and, for a
     non-Jetson profile, the SIMD class (device.isa: an AVX2-only host is not an AMX one,
-    whatever its core count). For Jetson
-    profiles the memory must also be within 25% of device.memory_gb (MemTotal is below the
-    module's size by the carve-outs), which tells AGX Orin 64GB, Orin NX 16GB and Orin
-    Nano 8GB apart; Orin NX 8GB and Orin Nano 8GB (both 6 cores, 8 GB) cannot be told
-    apart this way. For a non-Jetson profile the memory is not compared: it describes a
-    host class, not one machine.
+    whatever its core count). For Jetson profiles the memory must also be within 25% of
+    device.memory_gb (MemTotal is below the module's size by the carve-outs), which tells
+    AGX Orin 64GB, Orin NX 16GB and Orin Nano 8GB apart; Orin NX 8GB and Orin Nano 8GB
+    (both 6 cores, 8 GB) cannot be told apart this way. For a non-Jetson profile the
+    memory is not compared: it describes a host class, not one machine.
     """
     h = host or host_fingerprint()
     d = profile.device

@@ -32,8 +32,7 @@ def rounded_waypoints(wp) -> list:
 
 def joined(*notes: str | None) -> str | None:
     """One warning line from several ('; ' between them), None when there is none."""
-    kept = [n for n in notes if n]
-    return "; ".join(kept) if kept else None
+    return "; ".join(n for n in notes if n) or None
 
 
 @dataclass(frozen=True)
@@ -139,9 +138,7 @@ _LOG_FIELDS: dict[str, tuple[str | None, Callable | None]] = {
 @dataclass
 class StartReport:
     need: MemoryNeed
-    rss_before_mb: float
     rss_after_mb: float
     budget_mb: float
     warmup_s: float
-    predicted_ms: dict                # reasoning step kind -> predicted cost, ms
     first_frame: bool = True          # the first frame came within first_frame_wait_s

@@ -143,12 +143,7 @@ def lidar_to_model(points_rig: np.ndarray) -> np.ndarray:
     """LiDAR points [N, 4] in the rig frame -> the model's raw LiDAR frame [N, 4]:
     x left, y forward of the car's centre, z up from the sensor (LIDAR_HEIGHT_M)."""
     p = np.asarray(points_rig, np.float32)
-    out = np.empty_like(p[:, :4])
-    out[:, 0] = p[:, 1]
-    out[:, 1] = p[:, 0] - RIG_TO_CENTRE_M
-    out[:, 2] = p[:, 2] - LIDAR_HEIGHT_M
-    out[:, 3] = p[:, 3]
-    return out
+    return p[:, [1, 0, 2, 3]] - np.array([0.0, RIG_TO_CENTRE_M, LIDAR_HEIGHT_M, 0.0], np.float32)
 
 
 def rig_trajectory(waypoints: np.ndarray, time_now_us: int):
@@ -219,9 +214,7 @@ class SessionLoop:
         for frames in s.frame_history.values():
             if frames and hasattr(frames[-1], "points_xyzi"):
                 pts = frames[-1].as_array()
-                if not np.isfinite(pts[:, :3]).all():
-                    pts = pts[np.isfinite(pts[:, :3]).all(1)]
-                lidar = lidar_to_model(pts)
+                lidar = lidar_to_model(pts[np.isfinite(pts[:, :3]).all(1)])
         speed = s.speed_mps()
         pose = s.latest_pose()
         if not math.isfinite(speed) or (pose is not None and not (

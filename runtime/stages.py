@@ -235,12 +235,9 @@ class BundleStages:
     """The four stages, each on the backend its graph is built for, configured from a
     device profile.
 
-    Backends (edge.targets): a stage's manifest names the one it is built for. It runs
-    there when the profile's runtime.backends lists it and it is installed; otherwise on
-    onnxruntime (every stage graph is ONNX that onnxruntime runs), with one line in
-    `notes`. On the profile's own device (runtime.profiles.host_matches) a bundle built
-    for another target, or a stage for a backend the profile does not run, is refused
-    with the command that builds the right bundle (stage_backends).
+    Backends (edge.targets): each stage runs on the one its manifest names, or on
+    onnxruntime (every stage graph is ONNX) with a line in `notes`, or the bundle is
+    refused on the profile's own device: stage_backends.
 
     onnxruntime: the profile's providers, in its order, those this build lacks left out
     (listed in `unavailable` and `notes`), options from session_options (the CPU arena on,

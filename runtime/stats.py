@@ -55,10 +55,9 @@ def summarize(values_ms: Iterable[float], ps: Sequence[float] = DEFAULT_PS) -> d
     keys = ["mean", "min", *(percentile_key(p) for p in ps), "max"]
     if a.size == 0:
         return {"count": 0, **{k: None for k in keys}}
-    out = {"count": int(a.size), "mean": float(a.mean()), "min": float(a.min())}
-    out.update({percentile_key(p): v for p, v in percentiles(a, ps).items()})
-    out["max"] = float(a.max())
-    return out
+    return {"count": int(a.size), "mean": float(a.mean()), "min": float(a.min()),
+            **{percentile_key(p): v for p, v in percentiles(a, ps).items()},
+            "max": float(a.max())}
 
 
 class RollingStats:
@@ -78,16 +77,8 @@ class RollingStats:
         self.clear()
 
     def clear(self) -> None:
-        self._next = 0          # slot the next sample goes to
-        self._held = 0
-        self.seen = 0
-        self._sum = 0.0
-        self._max = -np.inf
-        self._min = np.inf
-
-    @property
-    def capacity(self) -> int:
-        return self._buf.shape[0]
+        self._next = self._held = self.seen = 0     # _next: the slot the next sample goes to
+        self._sum, self._max, self._min = 0.0, -np.inf, np.inf
 
     def __len__(self) -> int:
         return self._held

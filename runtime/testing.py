@@ -66,10 +66,8 @@ class FaultyStages:
 
     def __init__(self, stages, faults: tuple[Fault, ...] = (), sleep: Callable[[float], None] = time.sleep):
         self.inner, self.sleep = stages, sleep
-        self.faults: list[Fault] = []
+        self.faults: list[Fault] = list(faults)
         self.fired = {m: 0 for m in METHODS}
-        for f in faults:
-            self.arm(f)
 
     def arm(self, fault: Fault) -> None:
         self.faults.append(fault)

@@ -52,8 +52,7 @@ class TraceWriter:
         self.origin_s = time.perf_counter() if origin_s is None else origin_s
         self.pid = os.getpid() if pid is None else pid
         self.max_events = max_events
-        self.written = 0
-        self.dropped = 0
+        self.written = self.dropped = 0
         self._tids: dict[str, int] = {}
         self._first = True
         self._f = open(self.path, "w", encoding="utf-8", buffering=1 << 16)

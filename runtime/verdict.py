@@ -18,12 +18,10 @@ peak resident memory against the budget, answer latency against the reasoning ta
 - **Not measured** (`measured=None`, e.g. no reasoning answer completed) fails: a target
   cannot hold on a figure nobody has.
 
-`project(cost, device, projection, precision)` is a roofline: the time is the larger of
-compute time (each precision's flops over its peak times its efficiency, summed) and
-memory time (bytes moved over bandwidth times its efficiency), plus a fixed overhead per
-working node. It is a model, not a measurement: it knows nothing of caches, fusion
-failures, host-device copies or scheduling, and the efficiency factors are stated
-assumptions in the profile.
+`project(cost, device, projection, precision)` is a roofline (its docstring gives the
+formula): a model, not a measurement. It knows nothing of caches, fusion failures,
+host-device copies or scheduling, and the efficiency factors are stated assumptions in
+the profile.
 """
 from __future__ import annotations
 
