@@ -25,6 +25,13 @@ def tiny_model():
     return model
 
 
+@pytest.fixture(scope="module")
+def st():
+    """The tiny preset's four stages, exported once per process (tests/tiny_stages.py)."""
+    from tests.tiny_stages import tiny_stages
+    return tiny_stages()
+
+
 @pytest.fixture
 def frames():
     """A deterministic stream of synthetic frames (call next() on it)."""

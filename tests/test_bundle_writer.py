@@ -8,12 +8,12 @@ import shutil
 import numpy as np
 import pytest
 
-from edge.contract import MANIFEST, sha256_file
+from edge.contract import MANIFEST, STAGES, sha256_file
 from quantize.bundle_writer import BundleWriteError
 from quantize.pipeline import QuantizeOptions, build_bundle
 from quantize.precision import parse_precision
-from edge.contract import STAGES
-from runtime.bundle import BundleError, load_bundle
+from runtime.bundle import load_bundle
+from tests.test_bundle_loader import _refused
 from tests.tiny_stages import ort_run
 
 MANIFEST_KEYS = {"format", "version", "created", "preset", "model", "stages", "embeddings",
@@ -83,14 +83,6 @@ def test_loader_accepts_and_golden_outputs_reproduce(built):
             assert err <= bundle.tolerance[name], (name, t.name, err)
 
 
-def _refusal(path) -> str:
-    with pytest.raises(BundleError) as e:
-        load_bundle(path)
-    msg = str(e.value)
-    assert "\n" not in msg
-    return msg
-
-
 def _files(built):
     return sorted(json.loads((built.out / MANIFEST).read_text())["files"])
 
@@ -106,8 +98,7 @@ def test_one_changed_byte_in_any_file_is_refused(built, tmp_path, index):
     data = bytearray(p.read_bytes())
     data[len(data) // 2] ^= 0x01
     p.write_bytes(bytes(data))
-    msg = _refusal(dst)
-    assert "sha256 mismatch" in msg and rel in msg
+    _refused(dst, "sha256 mismatch", rel)
 
 
 def test_bundle_has_at_most_twelve_files(built):
@@ -117,13 +108,13 @@ def test_bundle_has_at_most_twelve_files(built):
 def test_missing_file_and_unknown_version_are_refused(built, tmp_path):
     dst = _copy(built, tmp_path)
     (dst / "backbone.onnx.data").unlink()
-    assert "missing" in _refusal(dst)
+    _refused(dst, "missing")
     dst2 = tmp_path / "v2"
     shutil.copytree(built.out, dst2)
     m = json.loads((dst2 / MANIFEST).read_text())
     m["version"] = 2
     (dst2 / MANIFEST).write_text(json.dumps(m))
-    assert "version 2" in _refusal(dst2)
+    _refused(dst2, "version 2")
 
 
 def test_writer_refuses_a_graph_that_disagrees_with_the_table(built, tmp_path):

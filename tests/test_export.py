@@ -10,14 +10,9 @@ from quantize.bundle_writer import check_graph_io
 from quantize.export import ExportError, check_stage, declare_io
 from edge.contract import STAGES, max_reason_t
 from quantize.stages import run_torch
-from tests.tiny_stages import ort_run, tiny_stages
+from tests.tiny_stages import ort_run
 
 ATOL = 1e-4
-
-
-@pytest.fixture(scope="module")
-def st():
-    return tiny_stages()
 
 
 def _assert_close(stage, st, feeds):

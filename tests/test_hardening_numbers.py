@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
+from tests.test_loop import fast_profile
 
 SHIPPED = Path(__file__).resolve().parents[1] / "profiles" / "cpu-2core.toml"
 
@@ -111,13 +112,8 @@ def test_profile_refuses_a_bad_output_before_measuring(case, bundle, tmp_path, c
     assert (bundle / "golden.npz").stat().st_size > 100
 
 
-def _fast_profile(tmp_path: Path) -> Path:
-    text = SHIPPED.read_text()
-    for k, v in (("tick_hz", "20.0"), ("planning_deadline_ms_p99", "50.0")):
-        text = _edit(text, k, v)
-    path = tmp_path / "fast.toml"
-    path.write_text(text)
-    return path
+def _fast_profile(tmp_path: Path) -> str:
+    return fast_profile(tmp_path, tick_hz="20.0", planning_deadline_ms_p99="50.0")
 
 
 def test_profile_creates_missing_folders_for_every_output_alike(bundle, tmp_path, capsys):

@@ -18,11 +18,6 @@ from tests.tiny_stages import ort_run, tiny_stages
 
 
 @pytest.fixture(scope="module")
-def st():
-    return tiny_stages()
-
-
-@pytest.fixture(scope="module")
 def calib(st):
     return calibration_feeds(st.cfg, st.tokenizer, 4)
 
