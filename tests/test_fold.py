@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from quantize.fold import fold_batchnorm
@@ -64,21 +65,17 @@ def _ops(model) -> list[str]:
     return [n.op_type for n in model.graph.node]
 
 
-def test_conv_bn_pairs_fold_and_the_outputs_stay():
-    model, feeds = _model(), _feeds()
+@pytest.mark.parametrize("same_bn, folded, left, atol", [
+    # a's first pair and b's fold, on the shared w1; the BN behind the ReLU stays: its
+    # shift cannot move into either Conv
+    (True, 2, 1, 2e-5),
+    (False, 0, 3, 1e-6),        # a shared weight with different BNs is left alone
+], ids=["conv-bn pairs fold", "shared weight with different bns"])
+def test_conv_bn_pairs_fold_and_the_outputs_stay(same_bn, folded, left, atol):
+    model, feeds = _model(same_bn_on_shared_weight=same_bn), _feeds()
     want = _run(model, feeds)
-    assert fold_batchnorm(model) == 2          # a's first pair and b's, on the shared w1
+    assert fold_batchnorm(model) == folded
     onnx.checker.check_model(model)
-    # The BN behind the ReLU stays: its shift cannot move into either Conv.
-    assert _ops(model).count("BatchNormalization") == 1
+    assert _ops(model).count("BatchNormalization") == left
     for got, ref in zip(_run(model, feeds), want):
-        np.testing.assert_allclose(got, ref, rtol=0, atol=2e-5)
-
-
-def test_a_shared_weight_with_different_bns_is_left_alone():
-    model, feeds = _model(same_bn_on_shared_weight=False), _feeds()
-    want = _run(model, feeds)
-    assert fold_batchnorm(model) == 0
-    assert _ops(model).count("BatchNormalization") == 3
-    for got, ref in zip(_run(model, feeds), want):
-        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=atol)

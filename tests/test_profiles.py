@@ -9,9 +9,8 @@ import pytest
 from runtime.profiles import (HostFingerprint, ProfileError, host_matches, list_profiles,
                               load_profile)
 
-SHIPPED = ["cpu-2core", "cpu-2core-10hz", "cpu-2core-amx", "cpu-2core-avx512", "cpu-2core-avx512-10hz",
-           "orin", "orin-nano-8gb",
-           "orin-nx-16gb"]
+SHIPPED = ["cpu-2core", "cpu-2core-10hz", "cpu-2core-amx", "cpu-2core-avx512",
+           "cpu-2core-avx512-10hz", "orin", "orin-nano-8gb", "orin-nx-16gb"]
 ORIN_TEXT = (Path(__file__).resolve().parents[1] / "profiles" / "orin.toml").read_text()
 
 

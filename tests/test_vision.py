@@ -3,6 +3,7 @@ with LMDrive's algorithm, point-order invariance, ONNX export, smol size."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -178,26 +179,17 @@ def test_lmdrive_checkpoint_loads_strictly(tmp_path, enc, base, prefix):
     assert torch.equal(run(fresh, x), ref)
 
 
-def test_missing_key_is_named(tmp_path, enc):
+@pytest.mark.parametrize("file, key, edit", [
+    ("v.pth.tar", "decoder.layers.1.multihead_attn.in_proj_bias", lambda s, k: s.pop(k)),
+    ("a.pth.tar", "lidar_backbone.extra.weight", lambda s, k: s.update({k: torch.zeros(1)})),
+    ("b.pth.tar", "rgb_patch_embed.backbone.bn1.bias", lambda s, k: s.update({k: s[k] + 1})),
+], ids=["missing", "unknown", "diverging duplicate"])
+def test_a_missing_unknown_or_diverging_key_is_named(tmp_path, enc, file, key, edit):
     state = lmdrive_state_dict(enc)
-    del state["decoder.layers.1.multihead_attn.in_proj_bias"]
-    path = tmp_path / "v.pth.tar"
-    torch.save({"state_dict": state}, path)
-    with pytest.raises(CheckpointError, match=r"decoder\.layers\.1\.multihead_attn\.in_proj_bias"):
-        load_vision_encoder(VisionEncoder(CFG), path)
-
-
-def test_unknown_key_and_diverging_duplicate_are_errors(tmp_path, enc):
-    state = lmdrive_state_dict(enc)
-    state["lidar_backbone.extra.weight"] = torch.zeros(1)
-    torch.save({"state_dict": state}, tmp_path / "a.pth.tar")
-    with pytest.raises(CheckpointError, match=r"lidar_backbone\.extra\.weight"):
-        load_vision_encoder(VisionEncoder(CFG), tmp_path / "a.pth.tar")
-    state = lmdrive_state_dict(enc)
-    state["rgb_patch_embed.backbone.bn1.bias"] = state["rgb_patch_embed.backbone.bn1.bias"] + 1
-    torch.save({"state_dict": state}, tmp_path / "b.pth.tar")
-    with pytest.raises(CheckpointError, match=r"rgb_patch_embed\.backbone\.bn1\.bias"):
-        load_vision_encoder(VisionEncoder(CFG), tmp_path / "b.pth.tar")
+    edit(state, key)
+    torch.save({"state_dict": state}, tmp_path / file)
+    with pytest.raises(CheckpointError, match=re.escape(key)):
+        load_vision_encoder(VisionEncoder(CFG), tmp_path / file)
 
 
 # Forward behaviour -------------------------------------------------------------------

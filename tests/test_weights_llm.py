@@ -87,7 +87,6 @@ def test_find_smollm2_gguf_names_the_install_command(monkeypatch):
 
 # --- tiny GGUF files written here (tests/gguf_files.py) ----------------------------
 
-
 def test_gguf_round_trip_unpermutes_q_and_k(tmp_path):
     model = random_backbone(TINY)
     path = tmp_path / "tiny.gguf"
@@ -98,17 +97,14 @@ def test_gguf_round_trip_unpermutes_q_and_k(tmp_path):
         torch.testing.assert_close(state[name], want, atol=0, rtol=0, msg=name)
 
 
-def test_gguf_of_another_architecture_is_refused(tmp_path):
-    path = tmp_path / "qwen.gguf"
-    write_gguf(path, TINY, random_backbone(TINY).state_dict(), arch="qwen2")
-    with pytest.raises(CheckpointError, match=r"qwen\.gguf.*architecture is 'qwen2'"):
-        read_gguf_llama(path)
-
-
-def test_gguf_missing_tensor_is_named(tmp_path):
-    path = tmp_path / "cut.gguf"
-    write_gguf(path, TINY, random_backbone(TINY).state_dict(), skip=("blk.1.ffn_up.weight",))
-    with pytest.raises(CheckpointError, match=r"cut\.gguf.*'blk\.1\.ffn_up\.weight'"):
+@pytest.mark.parametrize("name, kw, match", [
+    ("qwen.gguf", dict(arch="qwen2"), r"qwen\.gguf.*architecture is 'qwen2'"),
+    ("cut.gguf", dict(skip=("blk.1.ffn_up.weight",)), r"cut\.gguf.*'blk\.1\.ffn_up\.weight'"),
+], ids=["another architecture", "missing tensor"])
+def test_gguf_of_another_architecture_or_missing_a_tensor_is_refused(tmp_path, name, kw, match):
+    path = tmp_path / name
+    write_gguf(path, TINY, random_backbone(TINY).state_dict(), **kw)
+    with pytest.raises(CheckpointError, match=match):
         read_gguf_llama(path)
 
 
