@@ -14,8 +14,7 @@ from training.fit import Dataset, answer_inputs, penalised, seen_before
 @torch.no_grad()
 def planning_metrics(model: DSDrive, data: Dataset) -> dict:
     """ADE / FDE of the waypoint head and of constant velocity on the same frames; end."""
-    hidden = torch.from_numpy(data.hidden)
-    wp, end_logits = model.heads(hidden)
+    wp, end_logits = model.heads(torch.from_numpy(data.hidden))
     wp = wp.numpy()
     gt = data.waypoints
     cv = np.stack([constant_velocity_waypoints(v) for v in data.speed])

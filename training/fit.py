@@ -221,8 +221,7 @@ def fit(model: DSDrive, data: Dataset, bos_id: int, eos_id: int | None, opts: Fi
         vocab = torch.unique(torch.cat([vocab, torch.tensor([eos_id])]))
     vocab = torch.cat([vocab, hard_negatives(model.llm_model.embed_tokens.weight.detach(),
                                              vocab, opts.hard_negatives)])
-    V = model.llm_model.embed_tokens.weight.shape[0]
-    others = torch.ones(V, dtype=torch.bool)
+    others = torch.ones(model.llm_model.embed_tokens.weight.shape[0], dtype=torch.bool)
     others[vocab] = False
     others = torch.nonzero(others)[:, 0]
     norm = input_norm(data.hidden)

@@ -220,10 +220,8 @@ def fit(model, cache: PerceptionCache, opts: PerceptionOptions, checkpoint: Path
         model.get_parameter(name).requires_grad_(False)
     params = trainable(model) + list(heads.parameters())
     optim = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
-    rng = np.random.default_rng(opts.seed)
     step, history, evals = _resume(checkpoint, opts, model, heads, optim, log)
-    if step:
-        rng = np.random.default_rng([opts.seed, step])
+    rng = np.random.default_rng([opts.seed, step] if step else opts.seed)  # resumed: own stream
     cells = model.visual_encoder.lidar_backbone.point_pillar_net.pillar_cells
     t0 = time.perf_counter()
     while step < opts.steps:
