@@ -58,7 +58,6 @@ def serve_main(args) -> int:
     sessions = min(args.max_sessions, serve.sessions_in_budget(p))
     log_f = open(args.log, "a", encoding="utf-8") if args.log else None
     lock = threading.Lock()
-
     dropped = [0]
 
     def log(row):                   # a full disk or a closed file loses lines, never a reply

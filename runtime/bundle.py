@@ -191,8 +191,7 @@ def _read_manifest(root: Path) -> dict:
     safe_path(root, real_root, MANIFEST, "manifest")   # a symlink out of the bundle: refused
     try:
         with open(path, "rb") as f:
-            raw = f.read(MANIFEST_MAX_BYTES + 1)
-        text = raw.decode("utf-8")
+            text = f.read(MANIFEST_MAX_BYTES + 1).decode("utf-8")
     except UnicodeDecodeError:
         raise BundleError(f"{path}: not valid JSON (not UTF-8)") from None
     except OSError as e:

@@ -3,8 +3,7 @@ prefill, picks the context rows and applies the repeat penalty. No torch.
 
 The runtime's loop and the quantization report (quantize.report) both drive stages
 through it, so the report measures the path that ships. The stage backend is a
-runtime.backend.StageBackend (runtime.stages.BundleStages; test doubles in
-runtime.testing).
+runtime.backend.StageBackend.
 
 - `Planner.plan_tick(frame)` (the loop) and `Planner.plan_inputs(sensors, instruction)`
   (already preprocessed inputs: the accuracy report): the KV strategy (docs/design.md,

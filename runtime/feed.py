@@ -29,8 +29,7 @@ class FrameFeed:
         self._box: queue.Queue = queue.Queue(maxsize=1)       # (frame | _END | None, exc)
         self._want = threading.Event()
         self._stop = threading.Event()
-        self._in_flight = False
-        self._ended = False
+        self._in_flight = self._ended = False
         self._thread = threading.Thread(target=self._read, name=name, daemon=True)
         self._thread.start()
 

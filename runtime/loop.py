@@ -39,8 +39,7 @@ from edge.sensors import Frame, Preprocessor
 from runtime.actuation import Actuation
 from runtime.driver import Planner, PlanResult, Reasoner
 from runtime.intake import FIRST_FRAME_WAIT_S, FrameIntake
-from runtime.memory import (MemoryNeed, RssTracker, check_budget, estimate_need,
-                            release_free_heap, rss_mb)
+from runtime.memory import MB, MemoryNeed, RssTracker, check_budget, release_free_heap, rss_mb
 from runtime.reasoning_slot import ReasoningSlot
 from runtime.records import STAGE, SlotResult, StartReport, TickRecord, joined
 from runtime.scheduler import PLAN, CostModel, frame_wait_until, plan_costs
@@ -164,10 +163,10 @@ class Loop:
     def memory_need(self) -> MemoryNeed:
         """Weights (stage files) + both KV caches + the loop's buffers + the token table
         (whole: runtime.bundle reads it into memory, no longer maps it)."""
-        return estimate_need(self.weight_bytes,
-                             self.planner.cache.nbytes + self.reasoner.cache.nbytes,
-                             self.planner.buffer_bytes + self.reasoner.buffer_bytes,
-                             self.planner.embeddings.nbytes)
+        return MemoryNeed(self.weight_bytes / MB,
+                          (self.planner.cache.nbytes + self.reasoner.cache.nbytes) / MB,
+                          (self.planner.buffer_bytes + self.reasoner.buffer_bytes) / MB,
+                          self.planner.embeddings.nbytes / MB)
 
     def start(self, check_memory: bool = True) -> StartReport:
         """Warm up at the largest shapes (twice, then once more to seed the step-cost

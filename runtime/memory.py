@@ -2,9 +2,9 @@
 
 The need is stated before start: stage weights (their files' sizes; onnxruntime holds
 roughly that much once loaded), the two KV caches, the loop's preallocated buffers, and
-the token table (read into memory the runtime owns, so all of it is resident). Arenas (activations) are not estimated: the warm-up at the
-largest shapes fills them, and the resident set measured after it is what is held
-against the profile's budget.
+the token table (read into memory the runtime owns, so all of it is resident). Arenas
+(activations) are not estimated: the warm-up at the largest shapes fills them, and the
+resident set measured after it is what is held against the profile's budget.
 """
 from __future__ import annotations
 
@@ -54,12 +54,6 @@ class MemoryNeed:
         return (f"need ~{self.total_mb:.0f} MB: weights {self.weights_mb:.0f} + KV caches "
                 f"{self.kv_mb:.1f} + buffers {self.buffers_mb:.1f} + token table "
                 f"{self.embeddings_mb:.1f} MB, plus onnxruntime arenas (measured at warm-up)")
-
-
-def estimate_need(weight_bytes: int, kv_bytes: int, buffer_bytes: int,
-                  resident_embedding_bytes: int) -> MemoryNeed:
-    return MemoryNeed(weight_bytes / MB, kv_bytes / MB, buffer_bytes / MB,
-                      resident_embedding_bytes / MB)
 
 
 def check_budget(measured_mb: float, budget_mb: float, need: MemoryNeed | None,

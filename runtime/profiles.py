@@ -264,10 +264,6 @@ _TABLES = {"device": Device, "runtime": RuntimeSettings, "loop": LoopSettings,
            "projection": Projection}
 
 
-def _is_path(name_or_path: str) -> bool:
-    return name_or_path.endswith(".toml") or "/" in name_or_path or os.sep in name_or_path
-
-
 def list_profiles() -> list[str]:
     """Names of the profiles shipped in the `profiles` package, sorted."""
     root = resources.files(PROFILES_PACKAGE)
@@ -284,7 +280,7 @@ def load_profile(name_or_path: str) -> Profile:
     Raises ProfileError with one line: unknown name (listing the known ones), unreadable
     file, malformed TOML, or any schema violation (see the module docstring).
     """
-    if _is_path(name_or_path):
+    if name_or_path.endswith(".toml") or "/" in name_or_path or os.sep in name_or_path:
         path = Path(name_or_path)
         where, name = str(path), path.stem
         from edge.files import FileRefused, read_bytes
@@ -302,8 +298,7 @@ def load_profile(name_or_path: str) -> Profile:
             raise ProfileError(f"unknown profile {name_or_path!r}; known: "
                                f"{', '.join(list_profiles())} (or give a path to a .toml file)")
         where, name = f"profiles/{name_or_path}.toml", name_or_path
-        text = res.read_bytes()
-        path = res
+        text, path = res.read_bytes(), res
     from edge.files import max_nesting
     if max_nesting(text.decode("utf-8", "replace"), "\"'", "#") > MAX_TOML_DEPTH:
         raise ProfileError(f"{where}: nested deeper than {MAX_TOML_DEPTH} levels")

@@ -112,10 +112,9 @@ class TickRecord:
         out = {}
         for f in fields(self):
             name, convert = _LOG_FIELDS.get(f.name, (f.name, None))
-            if name is None:
-                continue
-            value = getattr(self, f.name)
-            out[name] = value if convert is None else convert(value)
+            if name is not None:
+                value = getattr(self, f.name)
+                out[name] = value if convert is None else convert(value)
         return out
 
 

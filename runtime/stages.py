@@ -1,9 +1,8 @@
 """The four stages behind one narrow interface, each on its backend (onnxruntime, or
 OpenVINO through runtime.ov_backend). No torch.
 
-Interface (runtime.backend.StageBackend, what runtime.driver calls; BundleStages here,
-FakeStages and FaultyStages in runtime.testing implement it; _Bound and _OvBound are its
-runtime.backend.StageRunner per stage):
+Interface (runtime.backend.StageBackend, whose implementations that module lists; _Bound
+and _OvBound are runtime.backend.StageRunners, one per stage):
     encode(inputs)                      -> frame_tokens [4, D]
     backbone(embeds [T,D], past_len, cache) -> (hidden [T,D], new_key, new_value [L,1,KVH,T,hd])
     plan(hidden [D])                    -> (waypoints [5,2] m, p_end)
