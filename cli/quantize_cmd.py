@@ -54,6 +54,10 @@ def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"evaluation instructions (default: {Q.eval_instructions})")
     p.add_argument("--calib-frames", type=int, default=Q.calib_frames, metavar="N",
                    help=f"static int8 calibration frames (default: {Q.calib_frames})")
+    p.add_argument("--int4-method", choices=("rtn", "gptq"), default=Q.int4_method,
+                   help="int4 for backbone weights off the checkpoint's 4-bit grid: 'rtn' "
+                        "(round to nearest) or 'gptq' (calibrated on drives and text; "
+                        f"minutes longer) (default: {Q.int4_method})")
     p.add_argument("--heads", choices=("trained", "seeded"), default=Q.heads,
                    help="with no --weights: 'trained' gives the preset's default trained "
                         "heads (trained once per $DSDRIVE_EDGE_HOME with `dsdrive-edge train`'s "
@@ -81,7 +85,7 @@ def quantize_main(args) -> int:
         target=args.target, backend=args.backend, out=args.out, workdir=args.workdir,
         max_waypoint_error=args.max_waypoint_error, eval_frames=args.eval_frames,
         eval_instructions=args.eval_instructions, calib_frames=args.calib_frames,
-        heads=args.heads, reuse=args.reuse)
+        int4_method=args.int4_method, heads=args.heads, reuse=args.reuse)
     t0 = time.perf_counter()
     try:
         job = quantize_job(req, Progress(sys.stdout, args.quiet, every_s=10.0,

@@ -7,8 +7,9 @@ then for each variant quantizes what it needs, times every stage in onnxruntime 
 builds the accuracy report. Variants: the named mixes fp32, int8, int4 of
 quantize.precision (int4's backbone stores SmolLM2's own Q4_1 blocks, exact: see
 quantize.native); int4-rtn: the int4 mix with its backbone re-quantized round to nearest
-(K permuted), the number to expect from weights that were never 4-bit; and int4-aligned:
-int4-rtn without its K permutation, so its blocks of 32 coincide with the checkpoint's.
+(K permuted), the number to expect from weights that were never 4-bit; int4-gptq: the
+same, calibrated (quantize.gptq); and int4-aligned: int4-rtn without its K permutation,
+so its blocks of 32 coincide with the checkpoint's.
 "Aligned" can mislead both ways: float zero points (HQQ) re-find the source grid almost
 exactly, while onnxruntime's integer zero points cannot sit on Q4_1's per-block offsets
 and turn them into one bias per block.
@@ -32,10 +33,10 @@ import numpy as np
 
 from edge.contract import STAGES, Precision
 from quantize.pipeline import (Data, QuantizeOptions, Reference, evaluate, stage_bytes,
-                               token_tables)
-from quantize.precision import (MIXES, RECIPES, CheckpointBlocks, PrecisionError,
-                                QuantContext, Recipe,
-                                parse_precision, quantize_stage, recipe_for)
+                               stage_calibration, token_tables)
+from quantize.precision import (GPTQ_BACKBONE, MIXES, RECIPES, CheckpointBlocks,
+                                PrecisionError, QuantContext, Recipe, parse_precision,
+                                quantize_stage, recipe_for)
 from quantize.stage_set import StageSet
 
 Variant = dict[str, tuple[Precision, Recipe | None]]  # stage -> (precision, recipe; None: table's)
@@ -53,6 +54,9 @@ def variants() -> dict[str, Variant]:
         "int8": mix("int8"),
         "int4": mix("int4"),
         "int4-rtn": {**mix("int4"), "backbone": (Precision.INT4, rtn("backbone"))},
+        # calibrated (quantize.gptq) instead of RTN, again without the checkpoint's blocks
+        "int4-gptq": {**mix("int4"), "backbone": (Precision.INT4, Recipe(tuple(
+            p for p in GPTQ_BACKBONE.passes if not isinstance(p, CheckpointBlocks))))},
         "int4-aligned": {**mix("int4"), "backbone": (Precision.INT4, aligned("backbone")),
                          "reason": (Precision.INT4, aligned("reason"))},
         # the int8 mix with the backbone's and reason stage's MatMulNBits computing in fp32
@@ -135,7 +139,7 @@ class Builds:
             dst = self.work / f"{stage}-{prec}-{len(self.built)}" / self.fp32[stage].name
             dst.parent.mkdir(parents=True)
             t = time.perf_counter()
-            ctx = QuantContext(calibration=lambda: iter(self.data.calib), workdir=self.work,
+            ctx = QuantContext(calibration=stage_calibration(stage, self.data), workdir=self.work,
                                checkpoint_blocks=self.blocks)
             quantize_stage(stage, prec, self.fp32[stage], dst, ctx, recipe=recipe)
             self.built[key] = dst, time.perf_counter() - t

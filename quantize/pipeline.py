@@ -16,6 +16,7 @@ reports progress through a callback; training.quantize_job calls it for the comm
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ from edge.weights.gguf_llama import find_smollm2_gguf
 from quantize.build_key import build_key
 from quantize.bundle_writer import BundleWriteError, StageArtifact, check_out_dir, write_bundle
 from quantize.export import ExportError, check_stage, export_graph, fold_and_fuse, save_model
+from quantize.gptq import backbone_calibration
 from quantize.native import checkpoint_blocks
 from quantize.precision import (DEFAULT_SPEC, PrecisionError, QuantContext, parse_precision,
                                 quantize_stage, resolve_precision)
@@ -73,6 +75,7 @@ class QuantizeOptions:
     eval_episodes: int = 6                    # instructions
     eval_frames: int = 8                      # frames per instruction (= steps)
     calib_frames: int = 16                    # encoder static-int8 calibration frames
+    int4_method: str = "rtn"                  # int4 off the checkpoint's grid (INT4_METHODS)
     reason_tokens: int = 64                   # greedy tokens compared (<= max_new_tokens)
     max_waypoint_error: float | None = None   # m, against the p99 over all horizons
     exporter: str = "dynamo"
@@ -107,6 +110,7 @@ class Data:
     calib: list[dict[str, np.ndarray]]        # encoder inputs, one dict per frame
     eval: object                              # quantize.report.EvalData
     feeds: dict[str, dict[str, np.ndarray]]   # stage -> example inputs (export, golden set)
+    backbone_calib: Callable[[], list] | None = None  # GPTQ's feeds (quantize.gptq), made once
 
 
 @dataclass
@@ -205,7 +209,8 @@ def read_data(ref: Reference, calib_frames: int, eval_episodes: int, eval_frames
                                        if not k.startswith("instruction")},
                            first["instruction_ids"], first["instruction_mask"],
                            bos_id=ref.tokenizer.bos_id)
-    return Data(calib, data, feeds)
+    backbone_calib = functools.cache(lambda: backbone_calibration(ref, ref.tokenizer))
+    return Data(calib, data, feeds, backbone_calib)
 
 
 def _checked(name: str, what: str, path: Path, spec: StageSpec, feeds: dict[str, np.ndarray],
@@ -249,12 +254,19 @@ def blocks_reader(ref: Reference):
 
 
 def quantize(name: str, precision: str, src: Path, dst: Path, data: Data, scratch: Path,
-             status: Status = lambda m: None, blocks=None) -> dict:
+             status: Status = lambda m: None, blocks=None, int4_method: str = "rtn") -> dict:
     """src (fp32) -> dst in `precision` through the stage's recipe; returns its settings.
     blocks: blocks_reader's function (the checkpoint's own 4-bit blocks), or None."""
-    ctx = QuantContext(calibration=lambda: iter(data.calib), checkpoint_blocks=blocks,
+    ctx = QuantContext(calibration=stage_calibration(name, data), checkpoint_blocks=blocks,
                        workdir=scratch, log=status)
-    return quantize_stage(name, precision, src, dst, ctx)
+    return quantize_stage(name, precision, src, dst, ctx, int4_method=int4_method)
+
+
+def stage_calibration(name: str, data: Data) -> Callable[[], list]:
+    """The stage's calibration feeds: the backbone's sequences (GPTQ), else encoder frames."""
+    if name == "backbone" and data.backbone_calib is not None:
+        return data.backbone_calib
+    return lambda: iter(data.calib)
 
 
 def reference_results(ref: Reference, data: Data, reason_tokens: int,
@@ -374,7 +386,8 @@ def _run_stages(opts: QuantizeOptions, cfg: ModelConfig, prec: dict[str, Precisi
     for name in STAGES:
         with run.step(f"quantize.{name}", f"{name}: {prec[name]}"):
             s.settings[name] = quantize(name, prec[name], fused[name].path, s.paths[name], data,
-                                        work.scratch, run.status, blocks_reader(ref))
+                                        work.scratch, run.status, blocks_reader(ref),
+                                        opts.int4_method)
             s.settings[name]["exporter"] = opts.exporter
     try:
         target = choose_backends(opts, cfg, s, lambda n: work.graph("openvino", files[n]), run,

@@ -19,7 +19,8 @@ ordered passes, each a frozen dataclass with one `apply`; fp32 is the recipe wit
   the kernels stream weights).
 - backbone int4: first the checkpoint's own Q4_1 blocks, stored as they are (quantize.native;
   SmolLM2: all 210 matmul weights, exact), then for what has none 4-bit weight-only
-  MatMulNBits with K permuted, the down projections 8-bit.
+  MatMulNBits with K permuted (`--int4-method gptq`: calibrated GPTQ, quantize.gptq), the
+  down projections 8-bit.
 - reason int4: 4-bit weight-only MatMulNBits with K permuted; the tied vocabulary
   projection stays 8-bit.
 A pass leaves weights alone by name with `exclude` (regex over checkpoint names such as
@@ -41,6 +42,7 @@ import onnx
 from edge.contract import STAGES, Precision
 from quantize.export import quiet_logs, save_model
 from quantize.fuse import set_nodes
+from quantize.gptq import Gptq
 
 PRECISIONS = tuple(Precision)
 FP32, INT8, INT4 = Precision.FP32, Precision.INT8, Precision.INT4
@@ -492,24 +494,36 @@ RECIPE_TABLE: dict[tuple[str, Precision], Recipe] = {
     **{(s, FP32): KEEP_FP32 for s in STAGES}, **RECIPES}
 
 
-def recipe_for(stage: str, precision: str) -> Recipe:
-    """The table's recipe for (stage, precision); PrecisionError when there is none."""
+# How int4 treats the weights that are not on the checkpoint's 4-bit grid (the llama-1b
+# preset, a checkpoint without GGUF blocks): "rtn", the table's (round to nearest, K
+# permuted), or "gptq" (quantize.gptq: calibrated on drives and text, minutes longer).
+INT4_METHODS = ("rtn", "gptq")
+GPTQ_BACKBONE = Recipe((CheckpointBlocks(), Gptq(exclude=(DOWN_PROJ,)), INT8_WO))
+
+
+def recipe_for(stage: str, precision: str, int4_method: str = "rtn") -> Recipe:
+    """The table's recipe for (stage, precision), the backbone's int4 by `int4_method`;
+    PrecisionError when there is none."""
     key = (stage, as_precision(precision))
+    if int4_method not in INT4_METHODS:
+        raise PrecisionError(f"unknown int4 method {int4_method!r}; known: "
+                             f"{', '.join(INT4_METHODS)}")
     if key not in RECIPE_TABLE:
         raise PrecisionError(f"no {precision} recipe for stage {stage}")
-    return RECIPE_TABLE[key]
+    return GPTQ_BACKBONE if int4_method == "gptq" and key == ("backbone", INT4) \
+        else RECIPE_TABLE[key]
 
 
 def quantize_stage(stage: str, precision: str, src: Path, dst: Path,
                    ctx: QuantContext | None = None,
-                   recipe: Recipe | None = None) -> dict:
+                   recipe: Recipe | None = None, int4_method: str = "rtn") -> dict:
     """fp32 graph at src -> graph at dst in `precision`; returns the recorded settings.
 
-    The recipe is the table's (fp32: no pass, the graph is copied); `recipe` overrides it
-    (measurements, tests).
+    The recipe is the table's (fp32: no pass, the graph is copied; int4: by int4_method);
+    `recipe` overrides it (measurements, tests).
     """
     precision = as_precision(precision)
-    recipe = recipe or recipe_for(stage, precision)
+    recipe = recipe or recipe_for(stage, precision, int4_method)
     model = _load(src)
     with quiet_logs():
         model, settings = recipe.apply(model, ctx or QuantContext())

@@ -14,7 +14,7 @@ from pathlib import Path
 from edge.config import DEFAULT_PRESET, PRESETS, get_preset
 from edge.model.build import WeightSources, default_weights, shipped_weights
 from quantize.pipeline import BuildResult, QuantizeOptions
-from quantize.precision import DEFAULT_SPEC, parse_precision
+from quantize.precision import DEFAULT_SPEC, INT4_METHODS, parse_precision
 
 MAX_FRAMES_ARG = 10_000        # --eval-frames / --eval-instructions / --calib-frames
 
@@ -37,6 +37,7 @@ class QuantizeRequest:
     eval_frames: int = QuantizeOptions.eval_frames
     eval_instructions: int = QuantizeOptions.eval_episodes
     calib_frames: int = QuantizeOptions.calib_frames
+    int4_method: str = QuantizeOptions.int4_method   # quantize.precision.INT4_METHODS
     heads: str = "trained"                    # trained | seeded
     reuse: bool = False
 
@@ -75,6 +76,9 @@ def resolve(req: QuantizeRequest) -> tuple[QuantizeOptions, bool]:
         backends = parse_backends(req.backend, target)
     except ValueError as e:            # PrecisionError, a bad --weights or --backend item
         raise RequestError(str(e)) from None
+    if req.int4_method not in INT4_METHODS:
+        raise RequestError(f"--int4-method must be one of {', '.join(INT4_METHODS)}, "
+                           f"got {req.int4_method!r}")
     for n, v in (("--eval-frames", req.eval_frames), ("--eval-instructions", req.eval_instructions),
                  ("--calib-frames", req.calib_frames)):
         if not 1 <= v <= MAX_FRAMES_ARG:
@@ -93,6 +97,7 @@ def resolve(req: QuantizeRequest) -> tuple[QuantizeOptions, bool]:
     opts = QuantizeOptions(preset=req.preset, weights=weights, precision=precision, out=out,
                            workdir=workdir, eval_episodes=req.eval_instructions,
                            eval_frames=req.eval_frames, calib_frames=req.calib_frames,
+                           int4_method=req.int4_method,
                            max_waypoint_error=req.max_waypoint_error, target=target,
                            backends=backends)
     return _with_default_heads(req, opts)
