@@ -30,8 +30,6 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-import onnxruntime as ort
-from onnxruntime.quantization.neural_compressor.weight_only import make_matmul_weight_only_node
 
 from edge.contract import MAX_BACKBONE_T
 from edge.history import kept_frames
@@ -49,8 +47,8 @@ class Gptq:
     """GPTQ weight-only pass (needs the stage's calibration feeds in QuantContext).
 
     block_size: weights per scale along K; percdamp: the share of the mean Hessian diagonal
-    added to it (numerical damping); actorder: quantize columns by falling Hessian
-    diagonal (off: the order of K, so blocks stay contiguous for MatMulNBits).
+    added to it (numerical damping). Columns go in the order of K (no act-order), so each
+    block of K is contiguous, as MatMulNBits stores it.
     """
     bits: int = 4
     block_size: int = 32
@@ -58,13 +56,12 @@ class Gptq:
     accuracy_level: int = 4
     exclude: tuple[str, ...] = ()    # weight names (regex fullmatch) this pass leaves alone
     percdamp: float = 0.01
-    actorder: bool = False
 
     def settings(self, samples: int = 0) -> dict:
         return {"method": "weight-only block-wise (MatMulNBits, GPTQ)", "bits": self.bits,
                 "block_size": self.block_size, "symmetric": self.symmetric,
                 "accuracy_level": self.accuracy_level, "block_axis": "K (input features)",
-                "ops": ["MatMul"], "percdamp": self.percdamp, "actorder": self.actorder,
+                "ops": ["MatMul"], "percdamp": self.percdamp,
                 "calibration": {"samples": samples, "seed": CALIBRATION_SEED,
                                 "what": "drives, teacher text, sampled text (backbone_calibration)"},
                 **({"exclude": list(self.exclude)} if self.exclude else {})}
@@ -96,6 +93,10 @@ def apply_gptq(model: onnx.ModelProto, cfg: Gptq, feeds: list[dict],
     """model with the targets (gptq_targets) as GPTQ MatMulNBits. One run per feed collects
     every target's input, Hessians for all at once (onnxruntime's gptq_quantize runs every
     feed once per input tensor: 180 for smol)."""
+    # onnxruntime is imported here, not at the top: importing it writes a session file to
+    # TMPDIR, which `quantize` must only do once its signal handlers are in place
+    from onnxruntime.quantization.neural_compressor.weight_only import \
+        make_matmul_weight_only_node
     targets = gptq_targets(model, cfg) if targets is None else targets
     inits = {t.name: t for t in model.graph.initializer}
     hessians = input_hessians(model, sorted({n.input[0] for n in targets}), feeds)
@@ -120,6 +121,7 @@ def apply_gptq(model: onnx.ModelProto, cfg: Gptq, feeds: list[dict],
 def input_hessians(model: onnx.ModelProto, names: list[str],
                    feeds: list[dict]) -> dict[str, np.ndarray]:
     """{tensor name: H [K, K] float64 = 2 X^T X / rows} over every feed's rows of X."""
+    import onnxruntime as ort                      # here, not at the top: see apply_gptq
     aug = onnx.ModelProto()
     aug.CopyFrom(model)
     aug.graph.output.extend(onnx.helper.make_empty_tensor_value_info(n) for n in names)
@@ -204,9 +206,10 @@ def backbone_calibration(ref, tokenizer, drives: int = 8, frames: int = 16,
                              + [tokens[f] for f in kept], 0)
         seqs.append(seq[:MAX_BACKBONE_T])
     source = SyntheticSource(seed=CALIBRATION_SEED)
-    text = " ".join(teacher_text(source.scene_at(i)[1], source.scene_at(i)[1].speed,
-                                 source.waypoints_at(i), variant=i)
-                    for i in range(0, 5 * text_frames, 5))
+    frames_at = range(0, 5 * text_frames, 5)
+    truths = [source.scene_at(i)[1] for i in frames_at]
+    text = " ".join(teacher_text(t, t.speed, source.waypoints_at(i), variant=i)
+                    for i, t in zip(frames_at, truths))
     ids = tokenizer.encode(text)
     seqs += [side.embed(ids[i:i + MAX_BACKBONE_T])
              for i in range(0, len(ids) - 1, MAX_BACKBONE_T)]

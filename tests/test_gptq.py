@@ -132,3 +132,5 @@ def test_int4_method_is_checked():
         recipe_for("backbone", "int4", "awq")
     with pytest.raises(RequestError, match="--int4-method must be one of rtn, gptq"):
         resolve(QuantizeRequest(int4_method="awq"))
+    opts, _ = resolve(QuantizeRequest(int4_method="gptq", heads="seeded"))
+    assert opts.int4_method == "gptq"
