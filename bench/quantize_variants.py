@@ -37,6 +37,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--eval-instructions", type=int, default=d.eval_episodes)
     ap.add_argument("--eval-frames", type=int, default=d.eval_frames)
     ap.add_argument("--calib-frames", type=int, default=d.calib_frames)
+    ap.add_argument("--reason-tokens", type=int, default=d.reason_tokens,
+                    help="greedy reasoning tokens compared per instruction (<= 128)")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", metavar="FILE")
@@ -67,11 +69,11 @@ def main(argv: list[str] | None = None) -> int:
         fp32[n] = fold_fuse(n, ref.cfg, raw, data, work / "fp32" / f"{n}.onnx").path
         log(f"export {n}: {time.perf_counter() - t:.1f} s")
     t = time.perf_counter()
-    ref_results = reference_results(ref, data, QuantizeOptions.reason_tokens)
+    ref_results = reference_results(ref, data, args.reason_tokens)
     log(f"reference: {time.perf_counter() - t:.1f} s")
     builds = Builds(work, fp32, data, log, blocks_reader(ref))
     results = {name: measure_variant(name, var, ref, data, ref_results, builds,
-                                             args.threads, args.reps, log)
+                                     args.threads, args.reps, log, args.reason_tokens)
                for name, var in variant_of.items()}
     print(format_tables(results, ref.cfg.name, args.threads))
     print()

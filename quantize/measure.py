@@ -148,14 +148,15 @@ class Builds:
 
 
 def measure_variant(name: str, var: Variant, ref: Reference, data: Data, ref_results,
-                    builds: Builds, threads: int, reps: int, log) -> dict:
+                    builds: Builds, threads: int, reps: int, log,
+                    reason_tokens: int = QuantizeOptions.reason_tokens) -> dict:
     """Sizes, quantization and stage times, and the accuracy report of one variant."""
     made = {s: builds.path(s, p, r) for s, (p, r) in var.items()}
     paths = {s: path for s, (path, _) in made.items()}
     precision = {s: p for s, (p, _) in var.items()}
     t = time.perf_counter()
-    rep = evaluate(ref, data, ref_results, StageSet(paths, precision),
-                   QuantizeOptions.reason_tokens, label=name)
+    rep = evaluate(ref, data, ref_results, StageSet(paths, precision), reason_tokens,
+                   label=name)
     log(f"evaluate {name}: {time.perf_counter() - t:.1f} s")
     table = token_tables(ref.model, precision)[1]
     return {"precision": precision,
