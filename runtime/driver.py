@@ -272,7 +272,7 @@ class Reasoner:
     def active(self) -> bool:
         return self.phase != ReasonPhase.IDLE
 
-    def start(self, planner: Planner, tick: int, now_s: float, why: str) -> None:
+    def start(self, planner: Planner, tick: int, why: str) -> None:
         """Snapshot the context of the tick just planned; the answer starts with a prefill."""
         self._begin(planner.context_rows(self._context), self.max_new)
         self.started_tick, self.why = tick, why

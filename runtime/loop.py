@@ -217,7 +217,7 @@ class Loop:
         next_slot = t_sched + self.period_s
         blocked = ("deadline missed: no reasoning" if missed else
                    "over the memory budget: no reasoning" if over else None)
-        why = self.slot.run(n, t_start, plan, blocked, next_slot) if self.reasoning else SlotResult()
+        why = self.slot.run(n, plan, blocked, next_slot) if self.reasoning else SlotResult()
         skipped = self._advance(next_slot)
         rec = TickRecord(
             tick=n, t_sched=t_sched, t_start=t_start, late_ms=max(0.0, (t_start - t_sched) * 1e3),

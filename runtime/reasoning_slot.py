@@ -36,10 +36,10 @@ class ReasoningSlot:
         self.reasoner.warm_up(self.costs.observe if measure else (lambda kind, s: None),
                               self.clock)
 
-    def run(self, tick: int, t_start: float, plan, blocked: str | None,
+    def run(self, tick: int, plan, blocked: str | None,
             next_slot: float) -> SlotResult:
-        """This tick's reasoning, after its control is published. tick, t_start (s): the
-        tick's; plan: its PlanResult (None: not planned); blocked: why it may run no step
+        """This tick's reasoning, after its control is published. tick: the tick's
+        number; plan: its PlanResult (None: not planned); blocked: why it may run no step
         (a missed deadline, over the memory budget) or None; next_slot: s on the clock,
         when the next tick is due."""
         r, work = self.reasoner, _Work(tick)
@@ -49,7 +49,7 @@ class ReasoningSlot:
             work.note = blocked
         else:
             if not r.active and self._pending and plan is not None:
-                r.start(self.planner, tick, t_start, self._pending)
+                r.start(self.planner, tick, self._pending)
                 work.events.append(ReasonEvent(ReasonEventKind.START, tick, self._pending))
                 self._pending = None
             while r.active and self._step(work, next_slot):

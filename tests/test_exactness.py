@@ -58,7 +58,7 @@ def test_runtime_matches_reference_recomputation(tiny_fp32_bundle):
         assert abs(r.p_end - p.p_end) < 1e-4, f"tick {i}"
         resets.add(r.reset_reason)
         if reason:
-            reasoner.start(planner, i, 0.0, "test")
+            reasoner.start(planner, i, "test")
             while not reasoner.step():
                 pass
             assert reasoner.answer_ids() == r.reasoning_ids, f"tick {i}: answers differ"

@@ -219,7 +219,7 @@ def test_reasoner_matches_recomputed_greedy_decoding():
     for fr in frames(6):
         planner.plan_tick(fr)
     r = Reasoner(st, CFG, st.tokenizer, st.embeddings)
-    r.start(planner, tick=5, now_s=0.0, why="test")
+    r.start(planner, tick=5, why="test")
     steps = 1
     while not r.step():
         steps += 1
