@@ -23,6 +23,7 @@ PRECISION_HELP = ("a mix (fp32 | int8 | int4 | default) and/or STAGE=PRECISION i
 def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
     from cli.args import add_preset
     from edge.targets import TARGETS, host_target
+    from quantize.precision import INT4_METHODS
     from training.quantize_job import QuantizeRequest as Q
     p = subparsers.add_parser("quantize", help="export + quantize the model into a bundle",
                               description=DESCRIPTION)
@@ -54,7 +55,7 @@ def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"evaluation instructions (default: {Q.eval_instructions})")
     p.add_argument("--calib-frames", type=int, default=Q.calib_frames, metavar="N",
                    help=f"static int8 calibration frames (default: {Q.calib_frames})")
-    p.add_argument("--int4-method", choices=("rtn", "gptq"), default=Q.int4_method,
+    p.add_argument("--int4-method", choices=INT4_METHODS, default=Q.int4_method,
                    help="int4 for backbone weights off the checkpoint's 4-bit grid: 'rtn' "
                         "(round to nearest) or 'gptq' (calibrated on drives and text; "
                         f"minutes longer) (default: {Q.int4_method})")

@@ -44,9 +44,9 @@ Variant = dict[str, tuple[Precision, Recipe | None]]  # stage -> (precision, rec
 
 def variants() -> dict[str, Variant]:
     mix = lambda name: {s: (p, None) for s, p in MIXES[name].items()}
-    # the int4 recipes without the checkpoint's own blocks: RTN (K permuted)
-    rtn = lambda stage: Recipe(tuple(p for p in RECIPES[(stage, Precision.INT4)].passes
-                                     if not isinstance(p, CheckpointBlocks)))
+    # an int4 recipe without the checkpoint's own blocks; rtn: the table's (K permuted)
+    no_blocks = lambda r: Recipe(tuple(p for p in r.passes if not isinstance(p, CheckpointBlocks)))
+    rtn = lambda stage: no_blocks(RECIPES[(stage, Precision.INT4)])
     aligned = lambda stage: rtn(stage).with_options(permute_k=False)
     fp32_compute = lambda stage: RECIPES[(stage, Precision.INT8)].with_options(accuracy_level=1)
     return {
@@ -55,8 +55,7 @@ def variants() -> dict[str, Variant]:
         "int4": mix("int4"),
         "int4-rtn": {**mix("int4"), "backbone": (Precision.INT4, rtn("backbone"))},
         # calibrated (quantize.gptq) instead of RTN, again without the checkpoint's blocks
-        "int4-gptq": {**mix("int4"), "backbone": (Precision.INT4, Recipe(tuple(
-            p for p in GPTQ_BACKBONE.passes if not isinstance(p, CheckpointBlocks))))},
+        "int4-gptq": {**mix("int4"), "backbone": (Precision.INT4, no_blocks(GPTQ_BACKBONE))},
         "int4-aligned": {**mix("int4"), "backbone": (Precision.INT4, aligned("backbone")),
                          "reason": (Precision.INT4, aligned("reason"))},
         # the int8 mix with the backbone's and reason stage's MatMulNBits computing in fp32
