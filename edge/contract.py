@@ -25,6 +25,7 @@ FORMAT = "dsdrive-edge-bundle"
 VERSION = 1
 MANIFEST = "manifest.json"
 EMBEDDINGS = "embed_tokens.npy"
+EMBEDDING_SCALES = "embed_scales.npy"     # a Q8_0 table's fp16 scales (edge.token_table)
 TOKENIZER = "tokenizer.json"
 TOKENIZER_CONFIG = "tokenizer_config.json"   # beside tokenizer.json (edge.tokenizer.CONFIG_NAME)
 GOLDEN = "golden.npz"

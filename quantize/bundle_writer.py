@@ -21,9 +21,11 @@ import numpy as np
 import onnx
 
 from edge.config import ModelConfig
-from edge.contract import (EMBEDDINGS, FORMAT, GOLDEN, MANIFEST, STAGES, TOKENIZER, VERSION,
-                           StageSpec, TensorSpec, io_mismatch, sha256_file, stage_specs)
+from edge.contract import (EMBEDDING_SCALES, EMBEDDINGS, FORMAT, GOLDEN, MANIFEST, STAGES,
+                           TOKENIZER, VERSION, StageSpec, TensorSpec, io_mismatch, sha256_file,
+                           stage_specs)
 from edge.paths import folder_problem
+from edge.token_table import BLOCK, Q8Table, stored_table
 
 EXTERNAL_MIN_BYTES = 1024     # initializers at least this big go to <stage>.onnx.data
 
@@ -237,15 +239,30 @@ def _write_files(tmp: Path, specs: dict[str, StageSpec], stages: dict[str, Stage
                                  "backend": art.backend,
                                  "quantization": jsonable(art.quantization),
                                  **spec.io_dict()}
-    all_fp32 = all(stages[n].precision == "fp32" for n in STAGES)
-    table = np.ascontiguousarray(embed_tokens, dtype=np.float32 if all_fp32 else np.float16)
-    np.save(tmp / EMBEDDINGS, table)
+    table = embed_tokens if isinstance(embed_tokens, Q8Table) else \
+        stored_table(embed_tokens, all(stages[n].precision == "fp32" for n in STAGES))
+    if isinstance(table, Q8Table):
+        np.save(tmp / EMBEDDINGS, table.q)
+        np.save(tmp / EMBEDDING_SCALES, table.d)
+    else:
+        np.save(tmp / EMBEDDINGS, table)
     if hasattr(tokenizer, "save"):
         tokenizer.save(tmp / TOKENIZER)
     else:
         shutil.copyfile(tokenizer, tmp / TOKENIZER)
     np.savez_compressed(tmp / GOLDEN, **{k: np.asarray(v) for k, v in golden.items()})
     return manifest_stages, table
+
+
+def embeddings_entry(table: np.ndarray | Q8Table) -> dict:
+    """The manifest's `embeddings`: the table's file, dtype and shape, and a Q8_0 table's
+    scales (edge.token_table)."""
+    if not isinstance(table, Q8Table):
+        return {"file": EMBEDDINGS, "dtype": table.dtype.name, "shape": list(table.shape)}
+    return {"file": EMBEDDINGS, "dtype": "int8", "shape": list(table.shape),
+            "format": "Q8_0", "block_size": BLOCK,
+            "scales": {"file": EMBEDDING_SCALES, "dtype": "float16",
+                       "shape": list(table.d.shape)}}
 
 
 def file_table(root: Path) -> dict[str, dict]:
@@ -269,7 +286,8 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
 
     tokenizer: an object with `save(path)` (edge.tokenizer.Tokenizer) or the path of a
     tokenizer.json to copy. golden: {"{stage}.in.{name}" | "{stage}.out.{name}": array}.
-    embed_tokens [V, D]: fp32 when every stage is fp32, else stored as fp16.
+    embed_tokens [V, D]: a Q8Table as it is, or fp32, stored as fp32 when every stage is
+    fp32, else as Q8_0 (edge.token_table.stored_table).
     build: what the bundle was built from (quantize.build_key), kept as the manifest's
     "build" for `quantize --reuse`. target: {name, measured_ms, ...} (quantize.target),
     the manifest's "target"; None writes none (every stage then must be onnxruntime's).
@@ -291,8 +309,7 @@ def write_bundle(out_dir: Path, *, cfg: ModelConfig, stages: dict[str, StageArti
             "preset": cfg.name,
             "model": cfg.to_dict(),
             "stages": manifest_stages,
-            "embeddings": {"file": EMBEDDINGS, "dtype": table.dtype.name,
-                           "shape": list(table.shape)},
+            "embeddings": embeddings_entry(table),
             "tokenizer": TOKENIZER,
             "golden": {"file": GOLDEN,
                        "tolerance": {n: float(golden_tolerance[n]) for n in STAGES}},

@@ -29,6 +29,7 @@ from edge.config import DEFAULT_PRESET, ModelConfig, get_preset
 from edge.contract import STAGES, Precision, StageSpec, stage_specs
 from edge.model.build import backbone_gguf, build_model
 from edge.targets import ONNXRUNTIME, host_target
+from edge.token_table import Q8Table, stored_table
 from edge.tokenizer import Tokenizer
 from edge.weights.gguf_llama import find_smollm2_gguf
 from quantize.build_key import build_key
@@ -150,12 +151,11 @@ def _ort_run(path: Path, spec: StageSpec, feeds: dict[str, np.ndarray]) -> dict[
                     s.run(None, {t.name: feeds[t.name] for t in spec.inputs})))
 
 
-def token_tables(model, precisions: dict[str, str]) -> tuple[np.ndarray, np.ndarray]:
+def token_tables(model, precisions: dict[str, str]) -> tuple[np.ndarray, np.ndarray | Q8Table]:
     """(the fp32 token table [V, D], the table as the bundle stores it: fp32 when every
-    stage is fp32, else fp16)."""
+    stage is fp32, else Q8_0, edge.token_table)."""
     table32 = model.llm_model.embed_tokens.weight.detach().numpy()
-    all_fp32 = all(p == Precision.FP32 for p in precisions.values())
-    return table32, (table32 if all_fp32 else table32.astype(np.float16))
+    return table32, stored_table(table32, all(p == Precision.FP32 for p in precisions.values()))
 
 
 def golden_set(cfg: ModelConfig, s: StageSet) -> tuple[dict[str, np.ndarray], dict[str, float]]:

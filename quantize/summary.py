@@ -14,10 +14,14 @@ def summary_table(result) -> str:
         rows.append(f"{name:<12}{st['precision']:<11}{st.get('backend', '-'):<13}"
                     f"{result.sizes[name] / 2**20:>9.1f}"
                     f"{m['golden']['tolerance'][name]:>13.2e}  {method}")
-    emb = m["files"][m["embeddings"]["file"]]["bytes"]
+    e = m["embeddings"]
+    emb = m["files"][e["file"]]["bytes"] + (m["files"][e["scales"]["file"]]["bytes"]
+                                            if "scales" in e else 0)
     total = sum(f["bytes"] for f in m["files"].values())
-    rows.append(f"{'embeddings':<12}{m['embeddings']['dtype']:<11}{emb / 2**20:>9.1f}"
-                f"{'':>13}  token table (read into memory at run time)")
+    q8 = e.get("format") == "Q8_0"
+    rows.append(f"{'embeddings':<12}{'Q8_0' if q8 else e['dtype']:<11}{emb / 2**20:>9.1f}"
+                f"{'':>13}  token table{', int8 + fp16 scales a block of 32' if q8 else ''} "
+                f"(read into memory at run time)")
     rows.append(f"{'bundle':<23}{total / 2**20:>9.1f}{'':>13}  all files")
     target = m.get("target", {})
     mb = target.get("resident_mb", {})

@@ -26,6 +26,7 @@ from edge.config import ConfigError, ModelConfig
 from edge.files import ZIP_MAGIC, read_npy, read_npy_header
 from edge.schema import JSON_WORDS, SchemaError, convert
 from edge.targets import BACKENDS, ONNXRUNTIME, TARGETS
+from edge.token_table import BLOCK, Q8Table
 from edge.contract import (FORMAT, MANIFEST, STAGES, TOKENIZER_CONFIG, VERSION, Precision,
                            TensorSpec, io_mismatch, sha256_file, stage_specs)
 
@@ -74,7 +75,7 @@ class Bundle:
     manifest: dict
     config: ModelConfig
     stages: dict[str, StageEntry]       # STAGES order
-    embeddings: np.ndarray              # [V, D], read into memory we own (no memory map)
+    embeddings: np.ndarray | Q8Table    # [V, D], read into memory we own (no memory map)
     tokenizer_path: Path
     golden_path: Path
     tolerance: dict[str, float]         # stage -> atol of the golden check
@@ -349,20 +350,40 @@ def _read_stages(root, real_root, stages: dict, files, cfg: ModelConfig) -> dict
     return out
 
 
-def _read_embeddings(root, real_root, emb: dict, files, cfg: ModelConfig) -> np.ndarray:
+def _read_embeddings(root, real_root, emb: dict, files, cfg: ModelConfig) -> np.ndarray | Q8Table:
+    """The token table: fp32 [V, D], or Q8_0 (int8 [V, D] + fp16 scales [V, D/32],
+    edge.token_table), as the manifest says and the files hold."""
     if not isinstance(emb, dict) or "file" not in emb:
         raise BundleError(f"{root / MANIFEST}: embeddings must be {{file, dtype, shape}}")
-    path = _listed(root, real_root, emb["file"], files, "embeddings")
-    try:        # into memory we own: a memory map of a file truncated under the loop is a SIGBUS
+    want = [cfg.backbone.vocab_size, cfg.backbone.dim]
+    q8 = emb.get("dtype") == "int8"
+    if q8 and (emb.get("format") != "Q8_0" or emb.get("block_size") != BLOCK
+               or not isinstance(emb.get("scales"), dict) or "file" not in emb["scales"]):
+        raise BundleError(f"{root / MANIFEST}: an int8 token table must be format Q8_0, "
+                          f"block_size {BLOCK}, with its scales {{file, dtype, shape}}")
+    table = _read_npy_as(root, real_root, emb, files, want, "int8" if q8 else "float32")
+    if q8:
+        scales = _read_npy_as(root, real_root, emb["scales"], files,
+                              [want[0], want[1] // BLOCK], "float16")
+        if not np.isfinite(scales).all():
+            raise BundleError(f"{root / MANIFEST}: the token table's scales are not all finite")
+        scales.flags.writeable = False
+        table = Q8Table(table, scales)
+    return table
+
+
+def _read_npy_as(root, real_root, entry: dict, files, want: list[int], dtype: str) -> np.ndarray:
+    """entry's .npy, read into memory we own (a memory map of a file truncated under the
+    loop is a SIGBUS), refused unless it is `dtype` `want` as the manifest says too."""
+    path = _listed(root, real_root, entry["file"], files, "embeddings")
+    try:
         table = read_npy(path)
     except (ValueError, OSError, EOFError) as e:
         raise BundleError(f"{path}: not a readable .npy ({e})") from None
-    want, shape, dtype = (cfg.backbone.vocab_size, cfg.backbone.dim), table.shape, table.dtype
-    if shape != want or list(shape) != emb.get("shape") \
-            or dtype.name != emb.get("dtype") or dtype.name not in ("float32", "float16"):
-        raise BundleError(f"{path}: {dtype.name} {list(shape)}, the manifest says "
-                          f"{emb.get('dtype')} {emb.get('shape')} and the model {list(want)} "
-                          f"(float32 or float16)")
+    shape, name = list(table.shape), table.dtype.name
+    if shape != want or shape != entry.get("shape") or name != entry.get("dtype") or name != dtype:
+        raise BundleError(f"{path}: {name} {shape}, the manifest says "
+                          f"{entry.get('dtype')} {entry.get('shape')} and the model {dtype} {want}")
     table.flags.writeable = False           # shared by the planner and the reasoner
     return table
 

@@ -55,9 +55,11 @@ def test_manifest_follows_the_design_schema(built):
     assert m["target"]["name"] == "x86-cpu" and m["target"]["measured_ms"] == {}
     assert m["target"]["fixed"] == dict.fromkeys(STAGES, "onnxruntime")
     assert set(m["golden"]["tolerance"]) == set(STAGES)
-    assert m["embeddings"] == {"file": "embed_tokens.npy", "dtype": "float16",
-                               "shape": [m["model"]["backbone"]["vocab_size"],
-                                         m["model"]["backbone"]["dim"]]}
+    v, d = m["model"]["backbone"]["vocab_size"], m["model"]["backbone"]["dim"]
+    assert m["embeddings"] == {"file": "embed_tokens.npy", "dtype": "int8", "shape": [v, d],
+                               "format": "Q8_0", "block_size": 32,
+                               "scales": {"file": "embed_scales.npy", "dtype": "float16",
+                                          "shape": [v, d // 32]}}
     assert m["weights"]["backbone"] == "untrained (seed 0)"
     assert "waypoint_error_m" in m["accuracy"] and "perplexity" in m["accuracy"]
 
@@ -87,7 +89,7 @@ def _files(built):
     return sorted(json.loads((built.out / MANIFEST).read_text())["files"])
 
 
-@pytest.mark.parametrize("index", range(12))
+@pytest.mark.parametrize("index", range(13))
 def test_one_changed_byte_in_any_file_is_refused(built, tmp_path, index):
     files = _files(built)
     if index >= len(files):
@@ -101,8 +103,8 @@ def test_one_changed_byte_in_any_file_is_refused(built, tmp_path, index):
     _refused(dst, "sha256 mismatch", rel)
 
 
-def test_bundle_has_at_most_twelve_files(built):
-    assert len(_files(built)) <= 12            # the parametrization above covers them all
+def test_bundle_has_at_most_thirteen_files(built):
+    assert len(_files(built)) <= 13            # the parametrization above covers them all
 
 
 def test_missing_file_and_unknown_version_are_refused(built, tmp_path):
