@@ -48,7 +48,8 @@ def variants() -> dict[str, Variant]:
     no_blocks = lambda r: Recipe(tuple(p for p in r.passes if not isinstance(p, CheckpointBlocks)))
     rtn = lambda stage: no_blocks(RECIPES[(stage, Precision.INT4)])
     aligned = lambda stage: rtn(stage).with_options(permute_k=False)
-    fp32_compute = lambda stage: RECIPES[(stage, Precision.INT8)].with_options(accuracy_level=1)
+    fp32_compute = lambda stage, prec=Precision.INT8: \
+        RECIPES[(stage, prec)].with_options(accuracy_level=1)
     return {
         "fp32": mix("fp32"),
         "int8": mix("int8"),
@@ -63,6 +64,10 @@ def variants() -> dict[str, Variant]:
         "int8-fp32-compute": {**mix("int8"),
                               "backbone": (Precision.INT8, fp32_compute("backbone")),
                               "reason": (Precision.INT8, fp32_compute("reason"))},
+        # the int4 mix so: the checkpoint's blocks then compute as exactly as they are stored
+        "int4-fp32-compute": {**mix("int4"),
+                              "backbone": (Precision.INT4, fp32_compute("backbone", Precision.INT4)),
+                              "reason": (Precision.INT4, fp32_compute("reason", Precision.INT4))},
     }
 
 

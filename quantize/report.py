@@ -12,7 +12,7 @@ side drives the stage files through the runtime's own stage driver (runtime.driv
 Planner and Reasoner over runtime.stages.BundleStages), so the report scores the path that
 ships: the instruction and the strided frames stay in the backbone's KV cache, an
 off-stride newest frame is transient, prefill goes in chunks, the context rows and the
-repeat penalty are the runtime's; token embeddings from the bundle's table (fp16 unless
+repeat penalty are the runtime's; token embeddings from the bundle's table (Q8_0 unless
 every stage is fp32). Logits for perplexity use the fp32 tied table on both sides, so the
 perplexity measures the backbone (and the embedding table), not an LM head the runtime
 never runs.
@@ -343,6 +343,19 @@ def _nll(hiddens: list[np.ndarray], table: np.ndarray, windows: list[list[int]])
     return total / count
 
 
+def answer_agreement(ref: list[int], cand: list[int], eos: int | None) -> tuple[float, int]:
+    """(agreement, the reference answer's length) over the answers as the runtime writes
+    them: each side's tokens up to and with its first EOS (all n when none). Positions
+    compared in order; an answer longer than the other counts its extra tokens as
+    disagreeing. The positional agreement over all n tokens also counts what a greedy
+    decoder writes after EOS, which no answer contains."""
+    def cut(ids: list[int]) -> list[int]:
+        return ids[:ids.index(eos) + 1] if eos is not None and eos in ids else ids
+    r, c = cut(ref), cut(cand)
+    same = sum(a == b for a, b in zip(r, c))
+    return same / max(len(r), len(c)), len(r)
+
+
 def compare(ref: SideResults, cand: SideResults, data: EvalData, cfg: ModelConfig,
             table: np.ndarray, cand_side: GraphSide | None = None) -> dict:
     """The report dict: reference vs candidate."""
@@ -384,9 +397,14 @@ def compare(ref: SideResults, cand: SideResults, data: EvalData, cfg: ModelConfi
         same = [np.mean([a == b for a, b in zip(r, c)]) for r, c in zip(ref.reasoning, cand.reasoning)]
         prefix = [next((i for i, (a, b) in enumerate(zip(r, c)) if a != b), len(r))
                   for r, c in zip(ref.reasoning, cand.reasoning)]
+        eos = data.tokenizer.eos_id if data.tokenizer is not None else None
+        answers = [answer_agreement(r, c, eos) for r, c in zip(ref.reasoning, cand.reasoning)]
         rep["reasoning"] = {"tokens": n, "answers": len(ref.reasoning),
                             "agreement": float(np.mean(same)),
                             "identical_prefix_mean": float(np.mean(prefix))}
+        if eos is not None:
+            rep["reasoning"]["answer_agreement"] = float(np.mean([a for a, _ in answers]))
+            rep["reasoning"]["answer_tokens_mean"] = float(np.mean([k for _, k in answers]))
         if cand_side is not None:
             forced = [np.mean([a == b for a, b in zip(r, cand_side.forced(ctx, r, data.bos_id))])
                       for r, ctx in zip(ref.reasoning, cand.contexts)]
@@ -423,6 +441,9 @@ def report_rows(rep: dict) -> list[tuple[str, str]]:
         rows.append((f"reasoning tokens agree ({r['answers']} x {r['tokens']})",
                      f"{r['agreement']:.3f}, identical prefix {r['identical_prefix_mean']:.1f}"
                      + (f", teacher-forced {tf:.3f}" if tf is not None else "")))
+        if "answer_agreement" in r:
+            rows.append((f"answers agree, up to EOS ({r['answer_tokens_mean']:.1f} tokens mean)",
+                         f"{r['answer_agreement']:.3f}"))
     return rows
 
 

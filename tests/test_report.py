@@ -20,8 +20,8 @@ from edge.contract import STAGES, stage_specs
 from edge.heads import p_end_from_logits
 from edge.tokenizer import Tokenizer
 from quantize.precision import quantize_stage
-from quantize.report import (GraphSide, TorchSide, compare, eval_data, run_side,
-                             text_window)
+from quantize.report import (GraphSide, TorchSide, answer_agreement, compare, eval_data,
+                             run_side, text_window)
 from runtime.bundle import load_bundle
 from runtime.stages import cpu_session
 
@@ -149,3 +149,14 @@ def test_fp32_candidate_matches_the_pytorch_reference(setup, tiny_model):
     assert abs(rep["perplexity"]["ratio"] - 1) < 1e-4
     assert rep["reasoning"]["agreement"] == 1.0
     assert rep["reasoning"]["teacher_forced_agreement"] == 1.0
+    assert rep["reasoning"]["answer_agreement"] == 1.0
+
+
+@pytest.mark.parametrize("ref, cand, want", [
+    ([5, 6, 2, 9, 9], [5, 6, 2, 7, 7], (1.0, 3)),       # what follows EOS (2) is no answer
+    ([5, 6, 7, 2], [5, 8, 7, 2], (0.75, 4)),
+    ([5, 6, 2], [5, 6, 7, 7, 2], (2 / 5, 3)),           # the longer answer's extra tokens
+    ([5, 6, 7], [5, 6, 7], (1.0, 3)),                   # no EOS: every token
+])
+def test_answer_agreement_counts_the_answers_up_to_their_eos(ref, cand, want):
+    assert answer_agreement(ref, cand, eos=2) == want
