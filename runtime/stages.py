@@ -130,6 +130,14 @@ class _Bound:
         return views
 
 
+def _weight_bytes(entry) -> int:
+    """A stage's file bytes, 0 where they cannot be sized (opening it will say why)."""
+    try:
+        return entry.weight_bytes
+    except OSError:
+        return 0
+
+
 def read_stage(path: Path) -> tuple[bytes, dict[str, bytearray]]:
     """A stage's ONNX bytes and its external data {location: bytes}, read into memory we
     own (BundleError when they cannot be read)."""
@@ -302,7 +310,11 @@ class BundleStages:
         self.openvino_precision: dict[str, str] = {}    # OpenVINO stage -> compute precision
         max_t = {"encoder": 0, "backbone": MAX_BACKBONE_T, "plan_heads": 0,
                  "reason": max_reason_t(self.cfg)}
-        for name, entry in entries.items():
+        # Largest first: opening a stage holds about two more copies of its weights for a
+        # moment (open_session), best paid while little else is resident. llama-1b int4's
+        # 728 MB backbone opened second had the run peak at 3280 MB, 700 over its steady set.
+        for name in sorted(entries, key=lambda n: _weight_bytes(entries[n]), reverse=True):
+            entry = entries[name]
             if self.backends[name] == OPENVINO:
                 self._bound[name] = self._ov_stage(entry)
                 continue
@@ -310,6 +322,8 @@ class BundleStages:
             check_session_io(entry, sess)
             self.sessions[name] = sess
             self._bound[name] = _Bound(sess, entry, max_t[name])
+        self._bound = {n: self._bound[n] for n in entries}                 # STAGES order
+        self.sessions = {n: self.sessions[n] for n in entries if n in self.sessions}
         d = self.cfg.backbone.dim
         self._embeds = {"backbone": np.zeros(MAX_BACKBONE_T * d, np.float32),
                         "reason": np.zeros(max_reason_t(self.cfg) * d, np.float32)}
