@@ -55,6 +55,9 @@ def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"evaluation instructions (default: {Q.eval_instructions})")
     p.add_argument("--calib-frames", type=int, default=Q.calib_frames, metavar="N",
                    help=f"static int8 calibration frames (default: {Q.calib_frames})")
+    p.add_argument("--reason-tokens", type=int, default=Q.reason_tokens, metavar="N",
+                   help=f"greedy reasoning tokens the report compares per instruction, at "
+                        f"most the answer's budget (default: {Q.reason_tokens})")
     p.add_argument("--int4-method", choices=INT4_METHODS, default=Q.int4_method,
                    help="int4 for backbone weights off the checkpoint's 4-bit grid: 'rtn' "
                         "(round to nearest) or 'gptq' (calibrated on drives and text; "
@@ -86,7 +89,7 @@ def quantize_main(args) -> int:
         target=args.target, backend=args.backend, out=args.out, workdir=args.workdir,
         max_waypoint_error=args.max_waypoint_error, eval_frames=args.eval_frames,
         eval_instructions=args.eval_instructions, calib_frames=args.calib_frames,
-        int4_method=args.int4_method, heads=args.heads, reuse=args.reuse)
+        reason_tokens=args.reason_tokens, int4_method=args.int4_method, heads=args.heads, reuse=args.reuse)
     t0 = time.perf_counter()
     try:
         job = quantize_job(req, Progress(sys.stdout, args.quiet, every_s=10.0,

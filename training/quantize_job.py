@@ -37,6 +37,7 @@ class QuantizeRequest:
     eval_frames: int = QuantizeOptions.eval_frames
     eval_instructions: int = QuantizeOptions.eval_episodes
     calib_frames: int = QuantizeOptions.calib_frames
+    reason_tokens: int = QuantizeOptions.reason_tokens   # 1..the preset's max_new_tokens
     int4_method: str = QuantizeOptions.int4_method   # quantize.precision.INT4_METHODS
     heads: str = "trained"                    # trained | seeded
     reuse: bool = False
@@ -84,6 +85,10 @@ def resolve(req: QuantizeRequest) -> tuple[QuantizeOptions, bool]:
         if not 1 <= v <= MAX_FRAMES_ARG:
             bound = ">= 1" if v < 1 else f"at most {MAX_FRAMES_ARG}"
             raise RequestError(f"{n} must be {bound}, got {v}")
+    most = PRESETS[req.preset].reasoning.max_new_tokens
+    if not 1 <= req.reason_tokens <= most:
+        raise RequestError(f"--reason-tokens must be in 1..{most} (the {req.preset} answer's "
+                           f"token budget), got {req.reason_tokens}")
     if req.max_waypoint_error is not None and not 0 <= req.max_waypoint_error <= 1000:
         raise RequestError(f"--max-waypoint-error must be a finite number of metres in "
                            f"[0, 1000], got {req.max_waypoint_error}")
@@ -97,7 +102,7 @@ def resolve(req: QuantizeRequest) -> tuple[QuantizeOptions, bool]:
     opts = QuantizeOptions(preset=req.preset, weights=weights, precision=precision, out=out,
                            workdir=workdir, eval_episodes=req.eval_instructions,
                            eval_frames=req.eval_frames, calib_frames=req.calib_frames,
-                           int4_method=req.int4_method,
+                           reason_tokens=req.reason_tokens, int4_method=req.int4_method,
                            max_waypoint_error=req.max_waypoint_error, target=target,
                            backends=backends)
     return _with_default_heads(req, opts)
