@@ -542,8 +542,10 @@ def describe_bundle(bundle: Bundle) -> str:
         io = (", ".join(t.name for t in st.inputs) + " -> "
               + ", ".join(t.name for t in st.outputs))
         lines.append(f"{name:<12}{st.precision:<11}{st.weight_bytes / 2**20:>9.1f}  {io}")
+    table = bundle.embeddings
+    kind = "Q8_0" if isinstance(table, Q8Table) else table.dtype.name
     lines.append(f"total weights {bundle.weight_bytes / 2**20:.1f} MB; token table "
-                 f"{bundle.embeddings.dtype} {list(bundle.embeddings.shape)}")
+                 f"{kind} {list(table.shape)}, {table.nbytes / 2**20:.1f} MB")
     lines += [f"weights {part}: {src}" for part, src in (m.get("weights") or {}).items()]
     lines += [f"built with {k} {v}" for k, v in (m.get("versions") or {}).items()]
     acc = _Accuracy(m.get("accuracy") or {}, bundle.root / MANIFEST)

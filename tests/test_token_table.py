@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from edge.token_table import BLOCK, Q8Table
-from runtime.bundle import load_bundle
+from runtime.bundle import describe_bundle, load_bundle
 from tests.test_bundle_loader import CFG, _manifest, _refused, _rehash, _write_manifest
 
 
@@ -75,6 +75,7 @@ def test_a_q8_bundle_loads_its_table_as_written(q8_bundle):
     e = _manifest(out)["embeddings"]
     assert (e["dtype"], e["format"], e["block_size"], e["scales"]["dtype"]) == \
         ("int8", "Q8_0", 32, "float16")
+    assert "token table Q8_0 [300, 64], 0.0 MB" in describe_bundle(load_bundle(out))
 
 
 @pytest.mark.parametrize("edit, words", [
