@@ -57,6 +57,10 @@ def variants() -> dict[str, Variant]:
         "int4-rtn": {**mix("int4"), "backbone": (Precision.INT4, rtn("backbone"))},
         # calibrated (quantize.gptq) instead of RTN, again without the checkpoint's blocks
         "int4-gptq": {**mix("int4"), "backbone": (Precision.INT4, no_blocks(GPTQ_BACKBONE))},
+        # the same with the reason stage's layers at 8 bits (its projection is 8-bit in both)
+        "int4-gptq-reason8": {**mix("int4"),
+                              "backbone": (Precision.INT4, no_blocks(GPTQ_BACKBONE)),
+                              "reason": (Precision.INT8, None)},
         "int4-aligned": {**mix("int4"), "backbone": (Precision.INT4, aligned("backbone")),
                          "reason": (Precision.INT4, aligned("reason"))},
         # the int8 mix with the backbone's and reason stage's MatMulNBits computing in fp32
