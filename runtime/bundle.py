@@ -381,9 +381,13 @@ def _read_npy_as(root, real_root, entry: dict, files, want: list[int], dtype: st
     except (ValueError, OSError, EOFError) as e:
         raise BundleError(f"{path}: not a readable .npy ({e})") from None
     shape, name = list(table.shape), table.dtype.name
+    if name == "float16" and dtype == "float32":
+        raise BundleError(f"{path}: a float16 token table, as bundles had before the Q8_0 "
+                          f"table; rebuild the bundle with `dsdrive-edge quantize`")
     if shape != want or shape != entry.get("shape") or name != entry.get("dtype") or name != dtype:
         raise BundleError(f"{path}: {name} {shape}, the manifest says "
-                          f"{entry.get('dtype')} {entry.get('shape')} and the model {dtype} {want}")
+                          f"{entry.get('dtype')} {entry.get('shape')}, the model needs {dtype} "
+                          f"{want}")
     table.flags.writeable = False           # shared by the planner and the reasoner
     return table
 

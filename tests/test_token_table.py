@@ -103,3 +103,15 @@ def test_non_finite_scales_are_refused(q8_bundle, tmp_path):
     np.save(d / "embed_scales.npy", scales)
     _rehash(d, "embed_scales.npy")
     _refused(d, "scales", "finite")
+
+
+def test_an_old_float16_table_is_refused_with_what_to_do(q8_bundle, tmp_path):
+    import shutil
+    d = tmp_path / "b"
+    shutil.copytree(q8_bundle[0], d)
+    np.save(d / "embed_tokens.npy", q8_bundle[1].astype(np.float16))
+    _rehash(d, "embed_tokens.npy")
+    m = _manifest(d)
+    m["embeddings"] = {"file": "embed_tokens.npy", "dtype": "float16", "shape": [300, 64]}
+    _write_manifest(d, m)
+    _refused(d, "float16 token table", "rebuild the bundle")
