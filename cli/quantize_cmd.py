@@ -56,8 +56,9 @@ def add_quantize_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--calib-frames", type=int, default=Q.calib_frames, metavar="N",
                    help=f"static int8 calibration frames (default: {Q.calib_frames})")
     p.add_argument("--reason-tokens", type=int, default=Q.reason_tokens, metavar="N",
-                   help=f"greedy reasoning tokens the report compares per instruction, at "
-                        f"most the answer's budget (default: {Q.reason_tokens})")
+                   help=f"greedy reasoning tokens the report compares per instruction, "
+                        f"1..128, at most the preset's answer budget used (default: "
+                        f"{Q.reason_tokens})")
     p.add_argument("--int4-method", choices=INT4_METHODS, default=Q.int4_method,
                    help="int4 for backbone weights off the checkpoint's 4-bit grid: 'rtn' "
                         "(round to nearest) or 'gptq' (calibrated on drives and text; "

@@ -122,7 +122,7 @@ def test_parse_precision():
     (["--weights", "llm=x"], "bad --weights 'llm=x'"),
     (["--eval-frames", "0"], "--eval-frames must be >= 1"),
     (["--reason-tokens", "129"], "--reason-tokens must be in 1..128"),
-    (["--preset", "tiny", "--reason-tokens", "17"], "--reason-tokens must be in 1..16"),
+    (["--reason-tokens", "0"], "--reason-tokens must be in 1..128"),
 ])
 def test_cli_usage_errors_are_one_line(capsys, argv, needle):
     from cli.main import main

@@ -37,7 +37,7 @@ class QuantizeRequest:
     eval_frames: int = QuantizeOptions.eval_frames
     eval_instructions: int = QuantizeOptions.eval_episodes
     calib_frames: int = QuantizeOptions.calib_frames
-    reason_tokens: int = QuantizeOptions.reason_tokens   # 1..the preset's max_new_tokens
+    reason_tokens: int = QuantizeOptions.reason_tokens   # 1..128; at most the preset's budget is used
     int4_method: str = QuantizeOptions.int4_method   # quantize.precision.INT4_METHODS
     heads: str = "trained"                    # trained | seeded
     reuse: bool = False
@@ -85,10 +85,10 @@ def resolve(req: QuantizeRequest) -> tuple[QuantizeOptions, bool]:
         if not 1 <= v <= MAX_FRAMES_ARG:
             bound = ">= 1" if v < 1 else f"at most {MAX_FRAMES_ARG}"
             raise RequestError(f"{n} must be {bound}, got {v}")
-    most = PRESETS[req.preset].reasoning.max_new_tokens
-    if not 1 <= req.reason_tokens <= most:
-        raise RequestError(f"--reason-tokens must be in 1..{most} (the {req.preset} answer's "
-                           f"token budget), got {req.reason_tokens}")
+    most = max(p.reasoning.max_new_tokens for p in PRESETS.values())
+    if not 1 <= req.reason_tokens <= most:      # the pipeline clamps to the preset's budget
+        raise RequestError(f"--reason-tokens must be in 1..{most} (the longest answer budget), "
+                           f"got {req.reason_tokens}")
     if req.max_waypoint_error is not None and not 0 <= req.max_waypoint_error <= 1000:
         raise RequestError(f"--max-waypoint-error must be a finite number of metres in "
                            f"[0, 1000], got {req.max_waypoint_error}")
