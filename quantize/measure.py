@@ -166,7 +166,7 @@ def measure_variant(name: str, var: Variant, ref: Reference, data: Data, ref_res
     rep = evaluate(ref, data, ref_results, StageSet(paths, precision), reason_tokens,
                    label=name)
     log(f"evaluate {name}: {time.perf_counter() - t:.1f} s")
-    table = token_tables(ref.model, precision)[1]
+    table = token_tables(ref, precision)[1]
     return {"precision": precision,
             "bytes": {s: stage_bytes(paths[s]) for s in STAGES},
             "embeddings_bytes": int(table.nbytes),

@@ -103,6 +103,8 @@ class Reference:
     provenance: dict[str, str]                # part -> weight source (the manifest's weights)
     tokenizer: object                         # edge.tokenizer.Tokenizer
     backbone_gguf: Path | None = None         # the GGUF the backbone came from (its blocks)
+    # token_tables' results by "every stage fp32": made once, not per evaluation and write
+    tables: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 @dataclass
@@ -151,11 +153,16 @@ def _ort_run(path: Path, spec: StageSpec, feeds: dict[str, np.ndarray]) -> dict[
                     s.run(None, {t.name: feeds[t.name] for t in spec.inputs})))
 
 
-def token_tables(model, precisions: dict[str, str]) -> tuple[np.ndarray, np.ndarray | Q8Table]:
+def token_tables(ref: Reference, precisions: dict[str, str]
+                 ) -> tuple[np.ndarray, np.ndarray | Q8Table]:
     """(the fp32 token table [V, D], the table as the bundle stores it: fp32 when every
-    stage is fp32, else Q8_0, edge.token_table)."""
-    table32 = model.llm_model.embed_tokens.weight.detach().numpy()
-    return table32, stored_table(table32, all(p == Precision.FP32 for p in precisions.values()))
+    stage is fp32, else Q8_0, edge.token_table), made once per reference: Q8_0 of
+    llama-1b's 128256 x 2048 table took 8.8 s and 2.1 GB of temporaries here."""
+    all_fp32 = all(p == Precision.FP32 for p in precisions.values())
+    if all_fp32 not in ref.tables:
+        table32 = ref.model.llm_model.embed_tokens.weight.detach().numpy()
+        ref.tables[all_fp32] = (table32, stored_table(table32, all_fp32))
+    return ref.tables[all_fp32]
 
 
 def golden_set(cfg: ModelConfig, s: StageSet) -> tuple[dict[str, np.ndarray], dict[str, float]]:
@@ -279,7 +286,7 @@ def evaluate(ref: Reference, data: Data, ref_results, s: StageSet, reason_tokens
              label: str = "bundle", status: Status = lambda m: None) -> dict:
     """The accuracy report of the stage graphs s.paths, each on its backend, against
     reference_results."""
-    table32, table = token_tables(ref.model, s.precisions)
+    table32, table = token_tables(ref, s.precisions)
     side = GraphSide(s.paths, ref.cfg, table, label=label, backends=s.backends,
                      settings=s.settings or None)
     cand = run_side(side, data.eval, _n_tokens(ref.cfg, reason_tokens), status)
@@ -309,7 +316,7 @@ def write(out: Path, ref: Reference, s: StageSet, report: dict, build: dict | No
             for n in STAGES}
     try:
         write_bundle(Path(out), cfg=ref.cfg, stages=arts,
-                     embed_tokens=token_tables(ref.model, s.precisions)[1],
+                     embed_tokens=token_tables(ref, s.precisions)[1],
                      tokenizer=ref.tokenizer, golden=golden, golden_tolerance=tol,
                      weights=ref.provenance, accuracy=report, build=build, target=target)
     except (BundleWriteError, OSError) as e:
