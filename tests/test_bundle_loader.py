@@ -128,14 +128,16 @@ def golden_for(graphs, cfg=CFG, seed=1):
     return out
 
 
-def make_bundle(root: Path, cfg=CFG) -> Path:
+def make_bundle(root: Path, cfg=CFG, q8: bool = False) -> Path:
+    """fp32 stages; the token table fp32, or Q8_0 with q8 (tests/test_token_table.py)."""
+    from edge.token_table import Q8Table
     from quantize.bundle_writer import StageArtifact, write_bundle
     graphs = stage_graphs(cfg)
     emb = (np.random.default_rng(2).standard_normal((cfg.backbone.vocab_size, cfg.backbone.dim))
            * 0.5).astype(np.float32)
     return write_bundle(Path(root), cfg=cfg,
                         stages={k: StageArtifact(g, "fp32") for k, g in graphs.items()},
-                        embed_tokens=emb, tokenizer=byte_tokenizer(), golden=golden_for(graphs, cfg),
+                        embed_tokens=Q8Table.quantize(emb) if q8 else emb, tokenizer=byte_tokenizer(), golden=golden_for(graphs, cfg),
                         golden_tolerance={k: 1e-5 for k in graphs},
                         weights={"all": "untrained (seed 0)"}, accuracy={})
 

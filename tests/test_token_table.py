@@ -7,7 +7,7 @@ import pytest
 
 from edge.token_table import BLOCK, Q8Table
 from runtime.bundle import describe_bundle, load_bundle
-from tests.test_bundle_loader import CFG, _manifest, _refused, _rehash, _write_manifest
+from tests.test_bundle_loader import _manifest, _refused, _rehash, _write_manifest
 
 
 def test_smollm2_table_is_its_checkpoint_q8_0_bit_for_bit():
@@ -50,32 +50,30 @@ def test_bad_shapes_are_refused():
 
 @pytest.fixture(scope="module")
 def q8_bundle(tmp_path_factory):
-    """The loader tests' small bundle with its table stored as Q8_0."""
-    from quantize.bundle_writer import StageArtifact, write_bundle
-    from tests.test_bundle_loader import byte_tokenizer, golden_for, stage_graphs
-    graphs = stage_graphs(CFG)
-    emb = (np.random.default_rng(2).standard_normal((CFG.backbone.vocab_size, CFG.backbone.dim))
-           * 0.5).astype(np.float32)
+    """tests/test_bundle_loader.make_bundle's small bundle with its table stored as Q8_0 (the
+    `bundle` fixture is the same with the fp32 table)."""
+    from tests.test_bundle_loader import make_bundle
     with pytest.MonkeyPatch.context() as mp:        # versions() would import torch (3 s)
         mp.setattr("quantize.bundle_writer.versions", lambda: {"torch": "n/a"})
-        out = write_bundle(tmp_path_factory.mktemp("q8") / "bundle", cfg=CFG,
-                           stages={k: StageArtifact(g, "fp32") for k, g in graphs.items()},
-                           embed_tokens=Q8Table.quantize(emb), tokenizer=byte_tokenizer(),
-                           golden=golden_for(graphs, CFG),
-                           golden_tolerance={k: 1e-5 for k in graphs},
-                           weights={"all": "untrained (seed 0)"}, accuracy={})
-    return out, emb
+        return make_bundle(tmp_path_factory.mktemp("q8") / "bundle", q8=True)
 
 
-def test_a_q8_bundle_loads_its_table_as_written(q8_bundle):
-    out, emb = q8_bundle
-    table = load_bundle(out).embeddings
+@pytest.fixture
+def q8_dir(q8_bundle, tmp_path):
+    """A copy of `q8_bundle` for a test to change."""
+    import shutil
+    return shutil.copytree(q8_bundle, tmp_path / "bundle")
+
+
+def test_a_q8_bundle_loads_its_table_as_written(q8_bundle, bundle):
+    table = load_bundle(q8_bundle).embeddings
     assert isinstance(table, Q8Table) and not table.q.flags.writeable
-    assert np.array_equal(table.dequantize(), Q8Table.quantize(emb).dequantize())
-    e = _manifest(out)["embeddings"]
+    fp32 = load_bundle(bundle).embeddings                        # the same table, stored fp32
+    assert np.array_equal(table.dequantize(), Q8Table.quantize(fp32).dequantize())
+    e = _manifest(q8_bundle)["embeddings"]
     assert (e["dtype"], e["format"], e["block_size"], e["scales"]["dtype"]) == \
         ("int8", "Q8_0", 32, "float16")
-    assert "token table Q8_0 [300, 64], 0.0 MB" in describe_bundle(load_bundle(out))
+    assert "token table Q8_0 [300, 64], 0.0 MB" in describe_bundle(load_bundle(q8_bundle))
 
 
 @pytest.mark.parametrize("edit, words", [
@@ -84,34 +82,25 @@ def test_a_q8_bundle_loads_its_table_as_written(q8_bundle):
     (lambda e: e.update(format="Q4_0"), ("format Q8_0",)),
     (lambda e: e["scales"].update(shape=[300, 4]), ("embed_scales.npy", "float16 [300, 2]")),
 ])
-def test_a_manifest_that_misstates_the_table_is_refused(q8_bundle, tmp_path, edit, words):
-    import shutil
-    d = tmp_path / "b"
-    shutil.copytree(q8_bundle[0], d)
-    m = _manifest(d)
+def test_a_manifest_that_misstates_the_table_is_refused(q8_dir, edit, words):
+    m = _manifest(q8_dir)
     edit(m["embeddings"])
-    _write_manifest(d, m)
-    _refused(d, *words)
+    _write_manifest(q8_dir, m)
+    _refused(q8_dir, *words)
 
 
-def test_non_finite_scales_are_refused(q8_bundle, tmp_path):
-    import shutil
-    d = tmp_path / "b"
-    shutil.copytree(q8_bundle[0], d)
-    scales = np.load(d / "embed_scales.npy")
+def test_non_finite_scales_are_refused(q8_dir):
+    scales = np.load(q8_dir / "embed_scales.npy")
     scales[3, 1] = np.inf
-    np.save(d / "embed_scales.npy", scales)
-    _rehash(d, "embed_scales.npy")
-    _refused(d, "scales", "finite")
+    np.save(q8_dir / "embed_scales.npy", scales)
+    _rehash(q8_dir, "embed_scales.npy")
+    _refused(q8_dir, "scales", "finite")
 
 
-def test_an_old_float16_table_is_refused_with_what_to_do(q8_bundle, tmp_path):
-    import shutil
-    d = tmp_path / "b"
-    shutil.copytree(q8_bundle[0], d)
-    np.save(d / "embed_tokens.npy", q8_bundle[1].astype(np.float16))
-    _rehash(d, "embed_tokens.npy")
-    m = _manifest(d)
+def test_an_old_float16_table_is_refused_with_what_to_do(q8_dir, bundle):
+    np.save(q8_dir / "embed_tokens.npy", load_bundle(bundle).embeddings.astype(np.float16))
+    _rehash(q8_dir, "embed_tokens.npy")
+    m = _manifest(q8_dir)
     m["embeddings"] = {"file": "embed_tokens.npy", "dtype": "float16", "shape": [300, 64]}
-    _write_manifest(d, m)
-    _refused(d, "float16 token table", "rebuild the bundle")
+    _write_manifest(q8_dir, m)
+    _refused(q8_dir, "float16 token table", "rebuild the bundle")
